@@ -60,7 +60,15 @@ class CostRegularizer(nn.Module):
             volume = F.pad(volume, (0, pads[0], 0, pads[1], 0, pads[2]), mode="replicate")
         skip0 = self.conv0a(self.conv0(volume))
         skip1 = self.conv2a(self.conv2(self.conv1(skip0)))
-        x = self.conv4a(self.conv4(self.conv3(skip1)))
+        x = self.conv3(skip1)
+        if torch.is_grad_enabled() and torch.is_autocast_enabled(x.device.type):
+            # oneDNN's bfloat16 weight gradient of these 64 -> 64 convolutions on the quarter
+            # grid is intermittently non-finite on CPU (torch 2.13); they hold a small share of
+            # the FLOPs, so training runs them in float32. Inference (no autograd) stays bf16.
+            with torch.autocast(x.device.type, enabled=False):
+                x = self.conv4a(self.conv4(x.float()))
+        else:
+            x = self.conv4a(self.conv4(x))
         x = skip1 + self.conv5(x)
         x = skip0 + self.conv6(x)
         return self.prob(x)[:, 0, :d, :h, :w]
