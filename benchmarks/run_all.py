@@ -40,7 +40,8 @@ SHORT_ARGS = {"bench_synth.py": ["--scenes", "1"], "bench_views.py": ["--sizes",
               "bench_reconstruct.py": ["--views", "3"]}
 #: Seconds a (heavy, light) speed script gets at most; in all they get at most SPEED_SHARE of
 #: the budget up front, plus whatever the quality rows left.
-SCRIPT_BUDGET = {"quick": (90, 60), "default": (180, 90), "full": (400, 400)}
+SCRIPT_BUDGET = {"quick": (90, 60), "default": (180, 90), "full": (400, 400),
+                 "card": (400, 400)}
 SPEED_SHARE = 0.4
 
 
@@ -159,6 +160,9 @@ def _parse() -> argparse.Namespace:
     mode.add_argument("--quick", action="store_true", help="smallest plan (a few minutes)")
     mode.add_argument("--full", action="store_true", help="every temple view at 640 px, more "
                       "references elsewhere (needs a fast machine for the 20 min budget)")
+    mode.add_argument("--card", action="store_true", help="the model card's quality numbers: "
+                      "reconstruct's default settings, every temple view (about 30 min on 2 "
+                      "cores; use with --no-speed and a larger --budget)")
     parser.add_argument("--weights", type=Path, help="checkpoint (default: the shipped one)")
     parser.add_argument("--max-size", type=int, help="override the plan's --max-size")
     parser.add_argument("--threads", type=int, help="torch threads for reconstruct")
@@ -221,7 +225,8 @@ def quality_rows(args, plan_name: str, deadline: float) -> list[Row]:
 
 def main() -> None:
     args = _parse()
-    plan_name = "quick" if args.quick else "full" if args.full else "default"
+    plan_name = ("quick" if args.quick else "full" if args.full else "card" if args.card
+                 else "default")
     start = time.monotonic()
     header = {"date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
               "load_start": os.getloadavg()[0], "argv": [Path(sys.argv[0]).name, *sys.argv[1:]],

@@ -44,7 +44,7 @@ class Plan:
     synth_scenes: int
     synth_views: int
     synth_size: str
-    max_size: int
+    max_size: int | None  # None: reconstruct's own default (the model card's setting)
     temple_every: int
     refs: dict = field(default_factory=dict)  # project -> number of references
 
@@ -55,6 +55,9 @@ PLANS = {
     "default": Plan(2, 5, "256x192", 320, 2,
                     {"dino_sparse_ring": 8, "kitchen_7scenes": 10, "fox_opencv": 5}),
     "full": Plan(4, 6, "320x240", 640, 1,
+                 {"dino_sparse_ring": 16, "kitchen_7scenes": 25, "fox_opencv": 10}),
+    # The model card: `aacvp reconstruct` with default settings everywhere, every temple view.
+    "card": Plan(4, 8, "640x480", None, 1,
                  {"dino_sparse_ring": 16, "kitchen_7scenes": 25, "fox_opencv": 10}),
 }
 
@@ -269,13 +272,18 @@ def project_rows(cli: Cli, project: Path, work: Path, data: Path, plan: Plan) ->
     names = registered_names(project)
     count = len(names) // plan.temple_every if temple else plan.refs.get(project.name, 5)
     refs = pick_refs(names, max(1, count))
-    max_size = plan.max_size if project.name != "fox_opencv" else int(plan.max_size * 1.5)
-    settings = f"{len(refs)} of {len(names)} images, --max-size {max_size}"
+    max_size = plan.max_size
+    if max_size is not None and project.name == "fox_opencv":
+        max_size = int(max_size * 1.5)
+    size_text = "default --max-size" if max_size is None else f"--max-size {max_size}"
+    settings = f"{len(refs)} of {len(names)} images, {size_text}"
     if not cli.has("reconstruct"):
         return [Row(f"sparse check: {project.name}", "not available", settings, 0,
                     "no `aacvp reconstruct`")]
-    run = work / "runs" / f"{project.name}_{len(refs)}x{max_size}"  # one folder per plan
-    args = ["--max-size", max_size, "--refs", ",".join(refs), "--no-fuse"]
+    run = work / "runs" / f"{project.name}_{len(refs)}x{max_size or 'default'}"  # per plan
+    args = ["--refs", ",".join(refs), "--no-fuse"]
+    if max_size is not None:
+        args = ["--max-size", max_size, *args]
     start = time.monotonic()
     reserve = min(FUSE_RESERVE, 0.3 * cli.left())
     if temple:
