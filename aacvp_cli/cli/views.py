@@ -86,7 +86,13 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Pick source views and depth ranges for every image; write views.json."""
         from aacvp_cli.io.layout import OutputLayout
-        from aacvp_cli.io.views_json import ViewsFile, views_to_json, write_views_json
+        from aacvp_cli.io.views_json import (
+            ViewsFile,
+            keep_extra,
+            read_views_json,
+            views_to_json,
+            write_views_json,
+        )
         from aacvp_cli.scene.colmap import load_scene
         from aacvp_cli.scene.plan import plan_references, views_file
 
@@ -95,6 +101,12 @@ def register(app: typer.Typer) -> None:
         shown = None if ref is None else resolve_ref(scene, ref)
         entries = plan_references(scene, num_src=num_src, depth_range=depth_range)
         target = OutputLayout(out_dir).views_json
+        if target.is_file():
+            try:
+                previous = read_views_json(target)
+            except InputError:
+                previous = None  # unreadable or foreign: replaced, as by the depth stage
+            keep_extra(entries, previous)
         write_views_json(target, views_file(scene, entries, num_src))
         log.info("Wrote %s (%d references).", target, len(entries))
         chosen = entries if shown is None else [entries[shown]]

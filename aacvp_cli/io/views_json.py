@@ -24,6 +24,9 @@ from aacvp_cli.io.atomic import atomic_write_text
 FORMAT = "aacvp-views"
 VERSION = 1
 
+#: The ``extra`` key of the depth stage's image grid (``{width, height, K, scale}``).
+PROCESSED_KEY = "processed"
+
 
 @dataclass
 class SourceEntry:
@@ -116,6 +119,31 @@ class ViewsFile:
         head.update({k: v for k, v in self.meta.items() if k not in ("format", "version")})
         head["references"] = [r.to_dict() for r in self.references]
         return head
+
+
+def keep_extra(entries: list[ReferenceEntry], previous: ViewsFile | None) -> None:
+    """Copy into ``entries`` the ``extra`` data of the same images in ``previous`` (in place).
+
+    Used when ``views.json`` is rewritten with fresh sources and ranges, so that what later
+    stages added survives. ``extra["processed"]`` is kept only while it is still valid: the
+    image's full size and ``K`` are those it was derived from; otherwise it is dropped and the
+    depth stage computes it again. Keys already in a fresh entry's ``extra`` win.
+    """
+    if previous is None:
+        return
+    old = {ref.name: ref for ref in previous.references}
+    for entry in entries:
+        before = old.get(entry.name)
+        if before is None:
+            continue
+        extra = dict(before.extra)
+        same_image = (
+            (before.width, before.height) == (entry.width, entry.height)
+            and np.allclose(before.K, entry.K, rtol=1e-9, atol=1e-9)
+        )
+        if not same_image:
+            extra.pop(PROCESSED_KEY, None)
+        entry.extra = {**extra, **entry.extra}
 
 
 def views_to_json(views: ViewsFile) -> str:

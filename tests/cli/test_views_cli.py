@@ -47,6 +47,29 @@ def test_views_writes_views_json_and_prints_tables(project, tmp_path):
     assert first.name in result.stdout and "shared" in result.stdout
 
 
+def test_rerun_keeps_the_processed_grid_and_other_extra_data(project, tmp_path):
+    out = tmp_path / "out"
+    assert run("views", project, "--out", out, "--num-src", 3).exit_code == 0
+    path = out / "views.json"
+    data = json.loads(path.read_text())
+    refs = data["references"]
+    for ref in refs:  # what the depth stage adds to each entry
+        ref["processed"] = {"width": 32, "height": 24, "scale": 0.5,
+                            "K": (np.asarray(ref["K"]) * [[0.5], [0.5], [1]]).tolist()}
+        ref["note"] = f"kept {ref['name']}"
+    refs[1]["width"] += 2  # as if the image had changed since: its grid is stale
+    path.write_text(json.dumps(data))
+    result = run("views", project, "--out", out, "--num-src", 2)
+    assert result.exit_code == 0, result.output
+    views = read_views_json(path)
+    assert all(len(r.sources) == 2 for r in views.references) and views.meta["num_src"] == 2
+    assert all(r.extra["note"] == f"kept {r.name}" for r in views.references)
+    assert "processed" not in views.references[1].extra
+    for before, after in zip(refs, views.references, strict=True):
+        if after is not views.references[1]:
+            assert after.extra["processed"] == before["processed"]
+
+
 def test_default_output_is_project_aacvp(tmp_path):
     make_project(tmp_path, rec=synthesize(num_views=3, num_points=50))
     assert run("views", tmp_path).exit_code == 0
