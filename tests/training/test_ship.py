@@ -1,0 +1,31 @@
+"""``training.ship``: a training checkpoint becomes model-only weights, read once."""
+
+from __future__ import annotations
+
+import torch
+
+from aacvp_cli.network.checkpoint import file_sha256, load_model, read_checkpoint, save_checkpoint
+from aacvp_cli.training import ship as ship_module
+from tests.inference.helpers import random_model
+
+
+def test_ship_keeps_the_model_and_the_record_drops_the_optimizer(tmp_path, monkeypatch):
+    torch.set_num_threads(1)
+    model = random_model(seed=2)
+    source, out = tmp_path / "best.pt", tmp_path / "shipped.pt"
+    extra = {"iteration": 7, "metrics": {"abs_rel": 0.1}, "train_config": {"lr": 1e-3},
+             "optimizer": {"state": {}, "param_groups": []}}
+    save_checkpoint(source, model, extra)
+    loads = []
+    real_load = torch.load
+    monkeypatch.setattr(torch, "load", lambda *a, **k: loads.append(a[0]) or real_load(*a, **k))
+    record = ship_module.ship(source, out)
+    assert loads == [source]
+    monkeypatch.undo()
+    assert record == {"iteration": 7, "metrics": {"abs_rel": 0.1}, "sha256": file_sha256(out),
+                      "path": str(out)}
+    shipped = read_checkpoint(out)
+    assert "optimizer" not in shipped and shipped["train_config"] == {"lr": 1e-3}
+    expected = model.state_dict()
+    for key, value in load_model(out).state_dict().items():
+        assert torch.equal(value, expected[key]), key
