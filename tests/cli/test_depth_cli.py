@@ -1,54 +1,22 @@
 """``aacvp depth`` and ``aacvp reconstruct --no-fuse`` through CliRunner, with the error paths.
 
-A copy of ``sample_data/synthetic_room`` and a random-init checkpoint, at ``--max-size 96``.
+A copy of ``sample_data/synthetic_room`` and a random-init checkpoint (the ``project`` and
+``weights`` fixtures of ``tests/conftest.py``), at ``--max-size 96``.
 """
 
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
-from typer.testing import CliRunner
 
-from aacvp_cli.cli.app import app
 from aacvp_cli.inference import runner as runner_module
-from tests.inference.helpers import random_checkpoint
+from tests.cli.helpers import assert_input_error, run
 
-SAMPLE = Path(__file__).parents[2] / "sample_data" / "synthetic_room"
 FAST = ["--max-size", "96", "--threads", "1", "--device", "cpu"]
-runner = CliRunner()
-
-
-def run(*args):
-    return runner.invoke(app, [str(a) for a in args])
-
-
-def assert_input_error(result, *fragments: str) -> str:
-    """Exit 2 with exactly one non-empty stderr line, starting ``error:``, holding fragments."""
-    assert result.exit_code == 2, (result.exit_code, result.output)
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), lines
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-    return lines[0]
-
-
-@pytest.fixture(scope="module")
-def weights(tmp_path_factory) -> Path:
-    torch.set_num_threads(1)
-    return random_checkpoint(tmp_path_factory.mktemp("weights") / "random.pt")
-
-
-@pytest.fixture
-def project(tmp_path) -> Path:
-    target = tmp_path / "room"
-    shutil.copytree(SAMPLE, target, ignore=shutil.ignore_patterns("gt_depth"))
-    return target
 
 
 def test_depth_from_inside_the_project_by_id_and_by_name(project, weights, monkeypatch):

@@ -8,28 +8,11 @@ import sys
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
-from aacvp_cli.cli.app import app
 from aacvp_cli.data.synthetic import generate_scene, write_colmap_project
 from aacvp_cli.io.pfm import write_pfm
 from aacvp_cli.io.ply import write_ply
-
-runner = CliRunner()
-
-
-def run(*args):
-    return runner.invoke(app, [str(a) for a in args])
-
-
-def assert_input_error(result, *fragments: str) -> str:
-    """Exit 2 with exactly one non-empty stderr line, starting ``error:``, holding fragments."""
-    assert result.exit_code == 2, (result.exit_code, result.output)
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), lines
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-    return lines[0]
+from tests.cli.helpers import assert_input_error, run
 
 
 @pytest.fixture(scope="module")

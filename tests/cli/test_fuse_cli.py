@@ -6,24 +6,9 @@ from __future__ import annotations
 import shutil
 
 import numpy as np
-import pytest
-from typer.testing import CliRunner
 
-from aacvp_cli.cli.app import app
 from aacvp_cli.io.ply import read_ply, write_ply
-from tests.cli.test_views_cli import assert_input_error
-from tests.fusion.scenes import gt_run
-
-runner = CliRunner()
-
-
-def run(*args):
-    return runner.invoke(app, [str(a) for a in args])
-
-
-@pytest.fixture(scope="module")
-def gt(tmp_path_factory):
-    return gt_run(tmp_path_factory.mktemp("gt"), seed=3, num_views=6)
+from tests.cli.helpers import assert_input_error, run
 
 
 def test_fuse_default_output_and_summary(gt, tmp_path):

@@ -6,28 +6,11 @@ import json
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
-from aacvp_cli.cli.app import app
 from aacvp_cli.io.mvsnet import read_cam_txt, read_pair_txt
 from aacvp_cli.io.views_json import read_views_json
+from tests.cli.helpers import assert_input_error, run
 from tests.colmap_projects import make_project, shared_project, synthesize
-
-runner = CliRunner()
-
-
-def run(*args: str):
-    return runner.invoke(app, [str(a) for a in args])
-
-
-def assert_input_error(result, *fragments: str) -> str:
-    """Exit 2 with exactly one non-empty stderr line, starting ``error:``, holding fragments."""
-    assert result.exit_code == 2, (result.exit_code, result.output)
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), lines
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

@@ -21,22 +21,17 @@ from tests.fusion.scenes import GtRun, gt_run, surface_distance
 CONFIG = FusionConfig()
 
 
-@pytest.fixture(scope="module")
-def base(tmp_path_factory) -> GtRun:
-    return gt_run(tmp_path_factory.mktemp("gt"), seed=3, num_views=6)
-
-
 @pytest.fixture()
-def run(base, tmp_path) -> GtRun:
-    """A private copy of the base project (tests may damage its depth maps)."""
-    project = shutil.copytree(base.project, tmp_path / "project")
-    return GtRun(project, project / "aacvp", base.scene, base.depths)
+def run(gt, tmp_path) -> GtRun:
+    """A private copy of the shared `gt` project (tests may damage its depth maps)."""
+    project = shutil.copytree(gt.project, tmp_path / "project")
+    return GtRun(project, project / "aacvp", gt.scene, gt.depths)
 
 
 @pytest.fixture(scope="module")
-def fused(base, tmp_path_factory):
+def fused(gt, tmp_path_factory):
     out = tmp_path_factory.mktemp("fused")
-    result = run_fusion(base.project, base.out, CONFIG, cloud=out / "scene.ply")
+    result = run_fusion(gt.project, gt.out, CONFIG, cloud=out / "scene.ply")
     return result, read_ply(result.cloud)
 
 
@@ -48,10 +43,10 @@ def within(run: GtRun, xyz: np.ndarray, share: float = 1e-3) -> tuple[float, flo
     return float(known.mean()), float(np.mean(dist[known] <= share * run.size))
 
 
-def test_points_lie_on_the_true_surface(base, fused):
+def test_points_lie_on_the_true_surface(gt, fused):
     result, cloud = fused
     assert result.num_points == len(cloud) > 5000
-    known, close = within(base, cloud.xyz)
+    known, close = within(gt, cloud.xyz)
     assert known > 0.95 and close > 0.99, (known, close)
     assert np.allclose(np.linalg.norm(cloud.normals, axis=1), 1.0, atol=1e-4)
     low, high = result.bbox
@@ -68,10 +63,10 @@ def test_each_surface_is_emitted_once(fused):
     assert len(keys) > 0.97 * len(cloud)
 
 
-def test_masks_and_preview(base, fused):
+def test_masks_and_preview(gt, fused):
     result, _ = fused
     for name in result.fused:
-        mask = cv2.imread(str(base.layout.mask(name)), cv2.IMREAD_GRAYSCALE)
+        mask = cv2.imread(str(gt.layout.mask(name)), cv2.IMREAD_GRAYSCALE)
         assert mask.shape == (120, 160) and set(np.unique(mask)) <= {0, 255}
         assert (mask > 0).mean() > 0.1
     preview = cv2.imread(str(result.preview))
@@ -146,10 +141,10 @@ def test_size_mismatch_with_views_json(run):
     ({"max_reproj": 1e-4}, "--max-reproj"),
     ({"max_depth_diff": 1e-9}, "--max-depth-diff"),
 ])
-def test_empty_result_names_the_threshold(base, tmp_path, change, fragment):
+def test_empty_result_names_the_threshold(gt, tmp_path, change, fragment):
     config = dataclasses.replace(CONFIG, **change)
     with pytest.raises(InputError, match="try") as info:
-        run_fusion(base.project, base.out, config, cloud=tmp_path / "empty.ply")
+        run_fusion(gt.project, gt.out, config, cloud=tmp_path / "empty.ply")
     assert fragment in str(info.value)
     assert not (tmp_path / "empty.ply").exists()
 
@@ -192,15 +187,15 @@ def test_run_json_gets_a_fusion_section_only_when_it_exists(run):
     assert data["fusion"]["config"]["max_reproj"] == 1.0
 
 
-def test_bad_options(base, tmp_path):
+def test_bad_options(gt, tmp_path):
     bad = [({"max_reproj": 0.0}, "--max-reproj"), ({"min_views": 0}, "--min-views"),
            ({"num_neighbours": 2}, "--num-neighbours 2 is below --min-views 3"),
            ({"mask_dir": str(tmp_path / "none")}, "--mask-dir"),
            ({"max_depth_diff": 1.0}, "--max-depth-diff")]
     for change, fragment in bad:
         with pytest.raises(InputError, match=fragment):
-            run_fusion(base.project, base.out, dataclasses.replace(CONFIG, **change))
+            run_fusion(gt.project, gt.out, dataclasses.replace(CONFIG, **change))
     with pytest.raises(InputError, match="does not exist"):
-        run_fusion(base.project, base.out, CONFIG, cloud=tmp_path / "no" / "scene.ply")
+        run_fusion(gt.project, gt.out, CONFIG, cloud=tmp_path / "no" / "scene.ply")
     with pytest.raises(InputError, match="must be a .ply"):
-        run_fusion(base.project, base.out, CONFIG, cloud=tmp_path / "scene.xyz")
+        run_fusion(gt.project, gt.out, CONFIG, cloud=tmp_path / "scene.xyz")

@@ -1,6 +1,7 @@
 """The depth stage through ``pipeline.depth_maps``: outputs, resume, failures, OOM retries.
 
-Runs on a copy of ``sample_data/synthetic_room`` with a random-init checkpoint at a small size
+Runs on a copy of ``sample_data/synthetic_room`` with a random-init checkpoint (the ``project``
+and ``weights`` fixtures of ``tests/conftest.py``) at a small size
 (``--max-size 96``: 96 x 72, one level), so every reference takes well under a second.
 """
 
@@ -8,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -24,23 +24,8 @@ from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm
 from aacvp_cli.io.views_json import read_views_json
 from aacvp_cli.scene.colmap import load_scene
-from tests.inference.helpers import random_checkpoint
 
-SAMPLE = Path(__file__).parents[2] / "sample_data" / "synthetic_room"
 SMALL = InferenceConfig(max_size=96, threads=1, device="cpu")
-
-
-@pytest.fixture(scope="module")
-def weights(tmp_path_factory) -> Path:
-    torch.set_num_threads(1)
-    return random_checkpoint(tmp_path_factory.mktemp("weights") / "random.pt")
-
-
-@pytest.fixture
-def project(tmp_path) -> Path:
-    target = tmp_path / "room"
-    shutil.copytree(SAMPLE, target, ignore=shutil.ignore_patterns("gt_depth"))
-    return target
 
 
 def _run(project: Path, refs, weights, config=SMALL, overwrite=False, out=None):
