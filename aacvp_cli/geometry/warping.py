@@ -80,8 +80,9 @@ def warp_features(
     rays = reference_rays(rot, h, w, offset)
     u, v, z = project_hypotheses(rays, trans, depth.float())
     mask = (z > 1e-6) & (u >= 0) & (u <= ws) & (v >= 0) & (v <= hs)
+    # Samples outside the source (or behind it) read a clamped border value that the mask
+    # zeroes later; u, v stay finite because z is clamped to eps above.
     grid = torch.stack([2 * u / ws - 1, 2 * v / hs - 1], dim=-1).view(b, d * h, w, 2)
-    grid = torch.where(mask.view(b, d * h, w, 1), grid, torch.full_like(grid, -2.0))
     # grid_sample reads all C channels of a corner at once from NHWC input: the same values,
     # 3-5x faster on CPU than from NCHW (the output layout is unchanged).
     src_features = src_features.contiguous(memory_format=torch.channels_last)

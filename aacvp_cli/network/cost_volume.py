@@ -45,23 +45,29 @@ def build_cost_volume(
     Convention: pixel-centre; ``offset`` is the tile's top-left pixel in the reference image.
     """
     total, count, square = None, None, None
+    inplace = not torch.is_grad_enabled()  # accumulate in place: no autograd to keep inputs for
     for feat, k_src, pose in zip(src_features, K_src, src_from_ref, strict=True):
         warped, mask = warp_features(feat, K_ref, k_src, pose, depth, offset)
         mask = mask.unsqueeze(1).to(warped.dtype)  # (B, 1, D, H, W)
         if mode == "gwc":
-            inplace = not torch.is_grad_enabled()
-            term = group_correlation(ref_features, warped, groups, inplace) * mask
+            term = group_correlation(ref_features, warped, groups, inplace)
+            term = term.mul_(mask) if inplace else term * mask
         elif mode == "variance":
             term = warped * mask
             sq = warped.square() * mask
             square = sq if square is None else square + sq
         else:
             raise ValueError(f"unknown cost volume mode {mode!r}")
-        total = term if total is None else total + term
-        count = mask if count is None else count + mask
+        if total is None:
+            total, count = term, mask
+        elif inplace:
+            total.add_(term)
+            count = count + mask
+        else:
+            total, count = total + term, count + mask
         del warped
     if mode == "gwc":
-        return total / count.clamp(min=1.0)
+        return total.div_(count.clamp_(min=1.0)) if inplace else total / count.clamp(min=1.0)
     ref = ref_features.unsqueeze(2)
     n = count + 1.0
     mean = (total + ref) / n
