@@ -58,7 +58,7 @@ PLANS = {
                  {"dino_sparse_ring": 16, "kitchen_7scenes": 25, "fox_opencv": 10}),
     # The model card: `aacvp reconstruct` with default settings everywhere, every temple view.
     "card": Plan(4, 8, "640x480", None, 1,
-                 {"dino_sparse_ring": 16, "kitchen_7scenes": 25, "fox_opencv": 10}),
+                 {"dino_sparse_ring": 16, "kitchen_7scenes": 100, "fox_opencv": 10}),
 }
 
 
