@@ -28,7 +28,13 @@ from aacvp_cli.errors import InputError
 from aacvp_cli.fusion.cloud import BoundingBox, FusedMarks, voxel_downsample
 from aacvp_cli.fusion.diagnose import FusionStats, empty_message
 from aacvp_cli.fusion.engine import Thresholds, fuse_reference
-from aacvp_cli.fusion.inputs import ViewCache, ViewInput, fusion_neighbours, plan_inputs
+from aacvp_cli.fusion.inputs import (
+    ViewCache,
+    ViewInput,
+    fusion_neighbours,
+    plan_inputs,
+    stale_depth_maps,
+)
 from aacvp_cli.fusion.preview import SplatRenderer, save_preview
 from aacvp_cli.io.atomic import atomic_write_bytes, atomic_write_text
 from aacvp_cli.io.layout import OutputLayout
@@ -110,6 +116,16 @@ def _check_inputs(layout: OutputLayout, inputs: list, references: list,
     if len(inputs) < 2:
         raise InputError(f"Fusion needs the depth maps of at least 2 images; only "
                          f"{inputs[0].name} has one in {layout.root / 'depth'}.")
+
+
+def _warn_stale(layout: OutputLayout, inputs: list) -> None:
+    stale = stale_depth_maps(layout, inputs)
+    if stale:
+        shown = ", ".join(stale[:5]) + (", ..." if len(stale) > 5 else "")
+        log.warning("%d of %d depth maps were not made with the settings of the last depth run "
+                    "in run.json (%s); they are fused as they are. Rerun `aacvp reconstruct` "
+                    "with --overwrite (or --refs those images) to make them match.",
+                    len(stale), len(inputs), shown)
 
 
 def cloud_target(path: Path) -> Path:
@@ -203,6 +219,7 @@ def run_fusion(
     views = read_views_json(layout.views_json) if layout.views_json.is_file() else None
     inputs, references, missing = plan_inputs(scene, layout, views, refs)
     _check_inputs(layout, inputs, references, missing)
+    _warn_stale(layout, inputs)
     neighbours = fusion_neighbours(scene, inputs, references, config.num_neighbours)
     min_views = _min_views(config, neighbours)
     thresholds = Thresholds(config.max_reproj, config.max_depth_diff, min_views)

@@ -10,6 +10,7 @@ Convention: COLMAP pixels; arrays are row 0 at the top; depth 0 means no depth.
 
 from __future__ import annotations
 
+import json
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -101,6 +102,26 @@ def plan_inputs(
     references = [by_index[i] for i in wanted if i in by_index]
     missing = [scene.views[i].name for i in wanted if i not in by_index]
     return inputs, references, missing
+
+
+def stale_depth_maps(layout: OutputLayout, inputs: list[ViewInput]) -> list[str]:
+    """Names of ``inputs`` whose depth map the last depth run did not make with its settings.
+
+    ``run.json`` records the config hash of the run (weights, size, levels, planes, ...) and,
+    per finished reference, the hash it was made with; a map recorded with another hash, or
+    not recorded at all, is stale. Without a readable ``run.json`` (maps from elsewhere)
+    nothing is stale.
+    """
+    try:
+        data = json.loads(layout.run_json.read_text(encoding="utf-8"))
+        current, records = data["config_hash"], data.get("references", {})
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    if not isinstance(records, dict):
+        return []
+    return [v.name for v in inputs
+            if not isinstance(records.get(v.name), dict)
+            or records[v.name].get("config_hash") != current]
 
 
 def fusion_neighbours(scene: Scene, inputs: list[ViewInput], references: list[ViewInput],

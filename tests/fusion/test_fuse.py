@@ -199,3 +199,24 @@ def test_bad_options(gt, tmp_path):
         run_fusion(gt.project, gt.out, CONFIG, cloud=tmp_path / "no" / "scene.ply")
     with pytest.raises(InputError, match="must be a .ply"):
         run_fusion(gt.project, gt.out, CONFIG, cloud=tmp_path / "scene.xyz")
+
+
+def test_depth_maps_from_other_settings_are_named(run, caplog, tmp_path):
+    names = sorted(p.name[: -len(".pfm")] for p in (run.out / "depth").glob("*.pfm"))
+    records = {name: {"config_hash": "new"} for name in names}
+    records[names[1]] = {"config_hash": "old"}  # made by an earlier run with other weights
+    del records[names[2]]  # on disk but never recorded
+    (run.out / "run.json").write_text(json.dumps({"config_hash": "new", "references": records}))
+    with caplog.at_level(logging.WARNING, logger="aacvp_cli"):
+        run_fusion(run.project, run.out, CONFIG, cloud=tmp_path / "a.ply")
+    messages = [r.getMessage() for r in caplog.records]
+    stale = [m for m in messages if "not made with the settings" in m]
+    assert len(stale) == 1 and f"2 of {len(names)}" in stale[0]
+    assert names[1] in stale[0] and names[2] in stale[0] and names[0] not in stale[0]
+
+    caplog.clear()
+    records[names[1]] = records[names[2]] = {"config_hash": "new"}
+    (run.out / "run.json").write_text(json.dumps({"config_hash": "new", "references": records}))
+    with caplog.at_level(logging.WARNING, logger="aacvp_cli"):
+        run_fusion(run.project, run.out, CONFIG, cloud=tmp_path / "b.ply")
+    assert not any("not made with the settings" in r.getMessage() for r in caplog.records)
