@@ -62,7 +62,14 @@ def load_model(path: Path | None = None, config: NetworkConfig | None = None) ->
     ``config`` is only used for foreign state dicts, which carry none.
     """
     path = Path(path) if path is not None else DEFAULT_WEIGHTS
-    payload = read_checkpoint(path)
+    return model_from_payload(read_checkpoint(path), path, config)
+
+
+def model_from_payload(payload, path: Path, config: NetworkConfig | None = None) -> AACVPMVSNet:
+    """Build the network from an already-read checkpoint ``payload`` (see ``load_model``).
+
+    ``path`` only names the file in errors; ``config`` is only used for foreign state dicts.
+    """
     if isinstance(payload, dict) and payload.get("format") == FORMAT:
         config = NetworkConfig(**payload["config"])
         state = payload["state_dict"]

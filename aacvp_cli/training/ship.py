@@ -10,37 +10,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from aacvp_cli.config import NetworkConfig
-from aacvp_cli.errors import InputError
 from aacvp_cli.network.checkpoint import (
     DEFAULT_WEIGHTS,
-    FORMAT,
     file_sha256,
-    map_foreign_state_dict,
+    model_from_payload,
     read_checkpoint,
     save_checkpoint,
 )
-from aacvp_cli.network.model import AACVPMVSNet
-
-
-def _model_from_payload(payload, path: Path) -> AACVPMVSNet:
-    """The network of an already-read checkpoint, as ``load_model(path)`` builds it."""
-    if isinstance(payload, dict) and payload.get("format") == FORMAT:
-        config = NetworkConfig(**payload["config"])
-        state = payload["state_dict"]
-    else:
-        config = NetworkConfig()
-        state = map_foreign_state_dict(payload, AACVPMVSNet(config).state_dict(), path)
-    model = AACVPMVSNet(config)
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as exc:
-        first = str(exc).splitlines()[0]
-        raise InputError(
-            f"The weights in {path} do not fit the network configuration {config.to_dict()}: "
-            f"{first}"
-        ) from exc
-    return model
 
 
 def ship(checkpoint: Path, out: Path = DEFAULT_WEIGHTS) -> dict:
@@ -49,7 +25,7 @@ def ship(checkpoint: Path, out: Path = DEFAULT_WEIGHTS) -> dict:
     The checkpoint is read once (a training checkpoint with its optimizer state can be large).
     """
     payload = read_checkpoint(checkpoint)
-    model = _model_from_payload(payload, Path(checkpoint))
+    model = model_from_payload(payload, Path(checkpoint))
     extra = {key: payload.get(key) for key in ("iteration", "metrics", "train_config")}
     save_checkpoint(out, model, extra)
     return {**{k: extra[k] for k in ("iteration", "metrics")}, "sha256": file_sha256(out),
