@@ -56,15 +56,22 @@ def _auto_or_int(value: str, option: str) -> int | None:
         raise InputError(f"{option} must be auto or a whole number, not {value!r}.") from None
 
 
-def build_config(preset: str, levels: str, tile: str, **options):
-    """The preset's ``InferenceConfig`` with ``--levels``, ``--tile`` and every other option that
-    was given (not None) applied."""
+def build_config(preset: str, levels: str, tile: str, *, max_memory: float | None = None,
+                 depth_range: tuple[float, float] | None = None, **options):
+    """The preset's ``InferenceConfig`` with the options of ``depth`` and ``reconstruct`` applied,
+    by their parameter names: ``levels`` and ``tile`` (auto or a number), ``max_memory`` (GB),
+    ``depth_range`` (MIN MAX) and every other option that was given (not None), named as its
+    config field. Both commands call this, so an option is translated in one place."""
     from aacvp_cli.config import INFERENCE_PRESETS
 
     if preset not in INFERENCE_PRESETS:
         raise InputError(f"--preset must be one of {', '.join(INFERENCE_PRESETS)}, not "
                          f"{preset!r}.")
     given = {k: v for k, v in options.items() if v is not None}
+    if max_memory is not None:
+        given["max_memory_gb"] = max_memory
+    if depth_range is not None:
+        given["depth_range"] = (float(depth_range[0]), float(depth_range[1]))
     return dataclasses.replace(INFERENCE_PRESETS[preset], levels=_auto_or_int(levels, "--levels"),
                                tile=_auto_or_int(tile, "--tile"), **given)
 
@@ -145,10 +152,6 @@ def print_summary(summary) -> None:
         console.print(failures)
 
 
-def _depth_range(value):
-    return None if value is None else (float(value[0]), float(value[1]))
-
-
 def register(app: typer.Typer) -> None:
     """Add the ``depth`` and ``reconstruct`` commands to ``app``."""
     app.command("depth")(depth_command)
@@ -184,8 +187,8 @@ def depth_command(
         raise InputError("Pass --ref ID|NAME with the reference image (or run `aacvp "
                          "reconstruct` for every image).")
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
-                          max_memory_gb=max_memory, precision=precision, device=device,
-                          threads=threads, depth_range=_depth_range(depth_range))
+                          max_memory=max_memory, precision=precision, device=device,
+                          threads=threads, depth_range=depth_range)
     _, summary = run_depth_stage(project, images, out, refs, config, weights, overwrite,
                                  echo=len(refs) > 1, transient=True)
     if len(refs) == 1 and summary.failed and summary.input_failures:
@@ -220,8 +223,8 @@ def reconstruct_command(
     Resumable: a rerun skips images whose outputs exist and match run.json's config hash.
     """
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
-                          max_memory_gb=max_memory, precision=precision, device=device,
-                          threads=threads, depth_range=_depth_range(depth_range))
+                          max_memory=max_memory, precision=precision, device=device,
+                          threads=threads, depth_range=depth_range)
     scene, summary = run_depth_stage(project, images, out, split_refs(refs), config, weights,
                                      overwrite)
     print_summary(summary)
