@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 from rich.console import Console
@@ -64,3 +66,12 @@ def make_progress(transient: bool = False) -> Progress:
         transient=transient,
         disable=state.quiet,
     )
+
+
+@contextmanager
+def image_progress(label: str, total: int | None = None) -> Iterator[Callable[[str], None]]:
+    """A transient progress bar ``label``; yields the ``on_image(name)`` callback that advances
+    it by one and shows the image's name."""
+    with make_progress(transient=True) as progress:
+        task = progress.add_task(label, total=total, status="")
+        yield lambda name: progress.update(task, advance=1, status=name)

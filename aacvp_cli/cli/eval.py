@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-from aacvp_cli.cli.console import make_progress, stdout_console
+from aacvp_cli.cli.console import image_progress, stdout_console
 from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import ImagesOpt, JsonOpt, ProjectArg
 from aacvp_cli.errors import InputError
@@ -116,11 +116,9 @@ def eval_depth(
                          f"0.02,0.05,0.1 (got '{thresholds}').") from None
     _existing(pred, "prediction folder")
     _existing(gt, "ground-truth folder")
-    with make_progress(transient=True) as progress:
-        task = progress.add_task("eval depth", total=None, status="")
+    with image_progress("eval depth") as on_image:
         report = evaluate_depth(pred, gt, gt_scale=gt_scale, thresholds=levels,
-                                min_conf=min_conf,
-                                on_image=lambda n: progress.update(task, advance=1, status=n))
+                                min_conf=min_conf, on_image=on_image)
     if json_out:
         _json(report.to_dict())
         return
@@ -271,11 +269,9 @@ def eval_sparse(
     from aacvp_cli.evaluation.sparse import sparse_check
 
     _existing(project, "project folder")
-    with make_progress(transient=True) as progress:
-        task = progress.add_task("eval sparse", total=None, status="")
+    with image_progress("eval sparse") as on_image:
         report = sparse_check(project, run, images=images, flag_drop=flag_drop,
-                              skip_missing=skip_missing,
-                              on_image=lambda n: progress.update(task, advance=1, status=n))
+                              skip_missing=skip_missing, on_image=on_image)
     if json_out:
         _json(report.to_dict())
         return
