@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from aacvp_cli.cli.console import make_progress
+from aacvp_cli.cli.console import image_progress
 from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import DepthRangeOpt, ImagesOpt, ProjectArg, RunOpt
 from aacvp_cli.errors import InputError
@@ -58,10 +58,9 @@ def export_mvsnet_command(
     out_dir = ensure_writable_dir(out)
     scene = load_scene(project, images=images, out_dir=work_dir)
     entries = plan_references(scene, num_src=num_src, depth_range=depth_range)
-    with make_progress(transient=True) as progress:
-        task = progress.add_task("export", total=len(entries), status="")
+    with image_progress("export", total=len(entries)) as on_image:
         export_mvsnet(scene, entries, out_dir, num_depth=num_depth, colmap_pixels=colmap_pixels,
-                      on_image=lambda name: progress.update(task, advance=1, status=name))
+                      on_image=on_image)
 
 
 @export_app.command("colmap")
@@ -98,13 +97,10 @@ def export_colmap_command(
         raise InputError(f"The mask folder {mask_dir} given with --mask-dir does not exist.")
     out_dir = ensure_writable_dir(out)
     scene = load_scene(project, images=images, out_dir=run_dir)
-    with make_progress(transient=True) as progress:
-        task = progress.add_task("export", total=None, status="")
+    with image_progress("export") as on_image:
         export_colmap_workspace(scene, run_dir, out_dir, min_conf=min_conf,
                                 num_neighbours=num_neighbours, mask_dir=mask_dir,
-                                sfm_pixels=sfm_pixels,
-                                on_image=lambda name: progress.update(task, advance=1,
-                                                                      status=name))
+                                sfm_pixels=sfm_pixels, on_image=on_image)
 
 
 def register(app: typer.Typer) -> None:
