@@ -29,6 +29,7 @@ from datetime import date
 from pathlib import Path
 
 import torch
+from machine import cpu_name
 
 from aacvp_cli.config import NetworkConfig
 from aacvp_cli.network.fast_inference import prepare_for_inference
@@ -210,8 +211,9 @@ def dispatch(name: str) -> dict:
 
 
 def report(threads: int) -> str:
+    cpu = cpu_name(fallback="unknown CPU")
     lines = [f"# Network benchmark ({date.today()})", "",
-             f"Machine: {platform.processor() or platform.machine()}, {_cpu_name()}, "
+             f"Machine: {platform.processor() or platform.machine()}, {cpu}, "
              f"{threads} threads, torch {torch.__version__}. The machine was shared with other "
              f"jobs (load average {os.getloadavg()[0]:.1f} at the start on "
              f"{os.cpu_count()} cores): "
@@ -260,16 +262,6 @@ def report(threads: int) -> str:
               f"saved for backward {gwc['saved_mb'] / var['saved_mb'] - 1:+.1%}, added RSS "
               f"{(gwc['peak_mb'] - gwc['base_mb']) / (var['peak_mb'] - var['base_mb']) - 1:+.1%}."]
     return "\n".join(lines) + "\n"
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
 
 
 def main() -> None:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -32,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from machine import cpu_name
 
 ROOT = Path(__file__).resolve().parents[1]
 TEMPLE = ROOT.parent / "shared" / "data" / "temple_ring"
@@ -208,18 +208,11 @@ def dispatch(name: str, args) -> dict:
     return {"scale": case_scale, "synthetic": case_synthetic}[kind](rest[0], args.weights)
 
 
-def _cpu_name() -> str:
-    cpuinfo = Path("/proc/cpuinfo")
-    lines = cpuinfo.read_text().splitlines() if cpuinfo.is_file() else []
-    names = [line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")]
-    return names[0] if names else platform.processor() or platform.machine()
-
-
 def report(args) -> str:
     """Run every case and return the markdown report (rows are printed as they come)."""
     load = " / ".join(f"{v:.1f}" for v in os.getloadavg())
     lines = [f"# Depth-stage benchmark ({date.today()})", "",
-             f"Machine: {_cpu_name()}, {args.threads} threads, torch {torch.__version__}; "
+             f"Machine: {cpu_name()}, {args.threads} threads, torch {torch.__version__}; "
              f"load average before the run {load} (shared machine: other jobs ran).",
              f"Weights: {args.weights or 'the shipped checkpoint'}.", ""]
     conv = run_case("conv", args)

@@ -27,6 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from machine import cpu_name
 from suite_quality import PLANS, Cli, Row, project_rows, run_bounded, synthetic_heldout
 
 HERE = Path(__file__).resolve().parent
@@ -84,16 +85,6 @@ def speed_rows(scripts: list[Path], deadline: float, caps: tuple[float, float], 
     return rows, outputs
 
 
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _memory_gb() -> str:
     try:
         kb = int(Path("/proc/meminfo").read_text().split()[1])
@@ -142,7 +133,7 @@ def report(rows, outputs, args, header: dict) -> str:
     """The text of ``results.md``."""
     parts = ["# aacvp benchmark results", "",
              f"- date: {header['date']}",
-             f"- machine: {_cpu()}, {os.cpu_count()} cores, {_memory_gb()}; load average "
+             f"- machine: {cpu_name()}, {os.cpu_count()} cores, {_memory_gb()}; load average "
              f"{header['load_start']:.1f} at the start, {os.getloadavg()[0]:.1f} at the end",
              f"- versions: {_versions()}",
              f"- {_weights_line(args.weights)}",
