@@ -13,8 +13,8 @@ import sys
 import pytest
 import torch
 
-from aacvp_cli.inference import runner as runner_module
 from tests.cli.helpers import assert_input_error, run
+from tests.inference.helpers import interrupt_second_reference
 
 FAST = ["--max-size", "96", "--threads", "1", "--device", "cpu"]
 
@@ -60,16 +60,7 @@ def test_every_image_unreadable_is_one_input_error(project, weights):
 
 
 def test_interrupt_exits_130_and_keeps_what_was_finished(project, weights, monkeypatch):
-    real = runner_module.DepthRunner._process
-    calls = []
-
-    def interrupted(self, index, entry):
-        calls.append(entry.name)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(self, index, entry)
-
-    monkeypatch.setattr(runner_module.DepthRunner, "_process", interrupted)
+    calls = interrupt_second_reference(monkeypatch)
     result = run("reconstruct", project, "--refs", "1,2,3", "--no-fuse", "--weights", weights,
                  *FAST)
     assert result.exit_code == 130 and "rerun to resume" in result.stderr

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from aacvp_cli.inference import runner
 from aacvp_cli.inference.engine import image_features
 from aacvp_cli.inference.predict import ViewInput
 from aacvp_cli.network.checkpoint import save_checkpoint
@@ -68,3 +69,19 @@ def view_inputs(model, images, K, poses, levels: int,
         feats = image_features(model, image, levels, device or torch.device("cpu"))
         out.append(ViewInput(feats, K, pose, image.shape[0], image.shape[1]))
     return out
+
+
+def interrupt_second_reference(monkeypatch) -> list[str]:
+    """Make ``DepthRunner._process`` raise KeyboardInterrupt at the second reference (the first
+    one finishes); returns the list the names of the references it was called for go to."""
+    real = runner.DepthRunner._process
+    calls: list[str] = []
+
+    def interrupted(self, index, entry):
+        calls.append(entry.name)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, index, entry)
+
+    monkeypatch.setattr(runner.DepthRunner, "_process", interrupted)
+    return calls

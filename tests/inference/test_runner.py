@@ -24,6 +24,7 @@ from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm
 from aacvp_cli.io.views_json import read_views_json
 from aacvp_cli.scene.colmap import load_scene
+from tests.inference.helpers import interrupt_second_reference
 
 SMALL = InferenceConfig(max_size=96, threads=1, device="cpu")
 
@@ -135,15 +136,7 @@ def test_other_runtime_errors_fail_only_that_reference(project, weights, monkeyp
 
 def test_interrupt_keeps_finished_outputs_and_a_rerun_resumes(project, weights, monkeypatch):
     real = runner.DepthRunner._process
-    calls = []
-
-    def interrupted(self, index, entry):
-        calls.append(entry.name)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(self, index, entry)
-
-    monkeypatch.setattr(runner.DepthRunner, "_process", interrupted)
+    calls = interrupt_second_reference(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         _run(project, [0, 1, 2], weights)
     monkeypatch.setattr(runner.DepthRunner, "_process", real)
