@@ -5,17 +5,11 @@ import torch
 
 from aacvp_cli.network.fast_inference import prepare_for_inference
 from aacvp_cli.network.model import AACVPMVSNet
+from tests.network.helpers import sideways_batch
 
 
 def _inputs(device, h=32, w=48, v=3):
-    torch.manual_seed(1)
-    images = torch.rand(1, v, 3, h, w)
-    K = torch.tensor([[40.0, 0, w / 2], [0, 40.0, h / 2], [0, 0, 1]]).expand(1, v, 3, 3).clone()
-    poses = torch.eye(4).expand(1, v, 4, 4).clone()
-    for s in range(1, v):
-        poses[:, s, 0, 3] = 0.15 * (-1) ** s
-    args = (images, K, poses, torch.tensor([1.0]), torch.tensor([4.0]))
-    return tuple(a.to(device) for a in args)
+    return sideways_batch(h, w, focal=40.0, v=v, device=device)
 
 
 def _devices(out) -> set:

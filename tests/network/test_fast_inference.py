@@ -16,6 +16,7 @@ from aacvp_cli.network.fast_layers import (
 )
 from aacvp_cli.network.model import AACVPMVSNet
 from aacvp_cli.network.regularization import ConvBnReLU3d
+from tests.network.helpers import sideways_batch
 
 
 def _model() -> AACVPMVSNet:
@@ -30,13 +31,7 @@ def _model() -> AACVPMVSNet:
 
 
 def _inputs(h=48, w=72, v=3):
-    torch.manual_seed(1)
-    images = torch.rand(1, v, 3, h, w)
-    K = torch.tensor([[60.0, 0, w / 2], [0, 60.0, h / 2], [0, 0, 1]]).expand(1, v, 3, 3).clone()
-    poses = torch.eye(4).expand(1, v, 4, 4).clone()
-    for s in range(1, v):
-        poses[:, s, 0, 3] = 0.15 * (-1) ** s
-    return images, K, poses, torch.tensor([1.0]), torch.tensor([4.0])
+    return sideways_batch(h, w, focal=60.0, v=v)
 
 
 @pytest.mark.parametrize("heads", [1, 2])
