@@ -152,8 +152,8 @@ def _parse() -> argparse.Namespace:
     mode.add_argument("--full", action="store_true", help="every temple view at 640 px, more "
                       "references elsewhere (needs a fast machine for the 20 min budget)")
     mode.add_argument("--card", action="store_true", help="the model card's quality numbers: "
-                      "reconstruct's default settings, every temple view (about 30 min on 2 "
-                      "cores; use with --no-speed and a larger --budget)")
+                      "reconstruct's default settings, every image of every project (about 40 "
+                      "min on 2 cores; use with --no-speed and --budget 3300)")
     parser.add_argument("--weights", type=Path, help="checkpoint (default: the shipped one)")
     parser.add_argument("--max-size", type=int, help="override the plan's --max-size")
     parser.add_argument("--threads", type=int, help="torch threads for reconstruct")

@@ -56,9 +56,9 @@ PLANS = {
                     {"dino_sparse_ring": 8, "kitchen_7scenes": 10, "fox_opencv": 5}),
     "full": Plan(4, 6, "320x240", 640, 1,
                  {"dino_sparse_ring": 16, "kitchen_7scenes": 25, "fox_opencv": 10}),
-    # The model card: `aacvp reconstruct` with default settings everywhere, every temple view.
+    # The model card: `aacvp reconstruct` with default settings, every image of every project.
     "card": Plan(4, 8, "640x480", None, 1,
-                 {"dino_sparse_ring": 16, "kitchen_7scenes": 100, "fox_opencv": 10}),
+                 {"dino_sparse_ring": 16, "kitchen_7scenes": 100, "fox_opencv": 50}),
 }
 
 
