@@ -34,6 +34,10 @@ from aacvp_cli.training.losses import depth_metrics, depth_pyramid, multilevel_l
 
 log = logging.getLogger(__name__)
 VALIDATION_SEED = 1_000_000
+#: The validation number ``best.pt`` is chosen by: the (scale-free) loss, the quantity trained.
+#: AbsRel was used first; it swings with a few near pixels of large relative error, so it
+#: picked iteration 500 over iterations with a 10 % lower loss and a better within-1 % share.
+BEST_KEY = "loss"
 
 
 @dataclass(frozen=True)
@@ -127,6 +131,8 @@ class Trainer:
         self.optimizer.load_state_dict(payload["optimizer"])
         self.scheduler.load_state_dict(payload["scheduler"])
         self.iteration, self.best = payload["iteration"], payload["best"]
+        if payload.get("best_key", "abs_rel") != BEST_KEY:  # chosen by another metric before
+            self.best = float("inf")
         self.rng.bit_generator.state = payload["rng"]
         log.info("resumed from %s at iteration %d", path, self.iteration)
 
@@ -134,7 +140,8 @@ class Trainer:
         path = Path(self.cfg.out_dir) / name
         save_checkpoint(path, self.model, {
             "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-            "iteration": self.iteration, "best": self.best, "rng": self.rng.bit_generator.state,
+            "iteration": self.iteration, "best": self.best, "best_key": BEST_KEY,
+            "rng": self.rng.bit_generator.state,
             "train_config": json.loads(self.cfg.to_json()), "metrics": metrics or {},
         })
         return path
@@ -256,8 +263,8 @@ def _loop(trainer: Trainer, cfg: TrainConfig, val_paths: list[Path],
                        "loss": metrics["loss"], "lr": info["lr"], "seconds": "",
                        "abs_rel": metrics["abs_rel"], "within_1pct": metrics["within_1pct"],
                        "scenes": len(trainer.train_paths)})
-            if metrics["abs_rel"] < trainer.best:
-                trainer.best = metrics["abs_rel"]
+            if metrics[BEST_KEY] < trainer.best:
+                trainer.best = metrics[BEST_KEY]
                 trainer.save("best.pt", metrics)
             trainer.refresh_scenes()
         if time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
