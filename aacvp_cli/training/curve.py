@@ -11,9 +11,10 @@ import numpy as np
 from aacvp_cli.io.atomic import atomic_write_bytes
 
 
-def read_log(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(train iterations, train loss, val iterations, val AbsRel) from ``train_log.csv``."""
-    train_it, train_loss, val_it, val_rel = [], [], [], []
+def read_log(path: Path) -> tuple[np.ndarray, ...]:
+    """(train iterations, train loss, val iterations, val AbsRel, val loss) from
+    ``train_log.csv``."""
+    train_it, train_loss, val_it, val_rel, val_loss = [], [], [], [], []
     with open(path, newline="") as handle:
         for row in csv.DictReader(handle):
             if row["kind"] == "train" and np.isfinite(float(row["loss"])):  # skipped steps
@@ -22,7 +23,9 @@ def read_log(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
             elif row["kind"] == "val" and row["abs_rel"]:
                 val_it.append(int(row["iteration"]))
                 val_rel.append(float(row["abs_rel"]))
-    return tuple(np.asarray(a, dtype=np.float64) for a in (train_it, train_loss, val_it, val_rel))
+                val_loss.append(float(row["loss"]))
+    return tuple(np.asarray(a, dtype=np.float64)
+                 for a in (train_it, train_loss, val_it, val_rel, val_loss))
 
 
 def _smooth(values: np.ndarray, window: int = 50) -> np.ndarray:
@@ -54,12 +57,14 @@ def _panel(x: np.ndarray, y: np.ndarray, title: str, colour, size=(640, 360)) ->
 
 
 def plot_curve(log_path: Path, png_path: Path) -> Path:
-    """Train loss (running mean) and validation AbsRel, side by side."""
-    train_it, train_loss, val_it, val_rel = read_log(log_path)
+    """Train loss (running mean), validation loss (what ``best.pt`` follows) and validation
+    AbsRel, side by side."""
+    train_it, train_loss, val_it, val_rel, val_loss = read_log(log_path)
     smooth = _smooth(train_loss)
     panels = [
         _panel(train_it[len(train_it) - len(smooth):], smooth, "train loss (running mean)",
                (200, 80, 0)),
+        _panel(val_it, val_loss, "validation loss (held-out synthetic)", (0, 120, 0)),
         _panel(val_it, val_rel, "validation AbsRel (held-out synthetic)", (0, 0, 200)),
     ]
     ok, data = cv2.imencode(".png", np.concatenate(panels, axis=1))
