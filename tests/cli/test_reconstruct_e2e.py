@@ -74,4 +74,5 @@ def test_reconstruct_sample_scene_end_to_end(tmp_path):
                      f"depth errors {errors}); see aacvp_cli/weights/MODEL_CARD.md")
     assert result.exit_code == 0, result.output
     if fusion:
-        assert (out / "scene.ply").is_file() and "scene.ply" in result.stderr
+        # The summary names the cloud (rich may wrap the long path: compare without spaces).
+        assert (out / "scene.ply").is_file() and "scene.ply" in "".join(result.stderr.split())
