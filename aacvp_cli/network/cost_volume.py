@@ -62,7 +62,7 @@ def build_cost_volume(
             total, count = term, mask
         elif inplace:
             total.add_(term)
-            count = count + mask
+            count.add_(mask)
         else:
             total, count = total + term, count + mask
         del warped

@@ -101,7 +101,8 @@ class AACVPMVSNet(nn.Module):
         """Features of every pyramid level, finest first.
 
         Shapes: images (N, 3, H, W) float in [0, 1] with H, W multiples of ``2**levels`` ->
-        ``levels + 1`` tensors (N, 16, H / 2**l, W / 2**l), float32, NCHW.
+        ``levels + 1`` tensors (N, 16, H / 2**l, W / 2**l), float32,
+        NCHW shape (NHWC memory layout with ``channels_last``).
         Without autograd, levels over ``feature_chunk_pixels`` go through the extractor a few
         images or overlapping rows at a time (same result, bounded memory).
         """
@@ -112,7 +113,10 @@ class AACVPMVSNet(nn.Module):
             with self._autocast(image.device):
                 feats = extract_features(self.features, normalize_images(image), chunk,
                                          channels_last)
-            out.append(feats.float())
+            feats = feats.float()
+            # NHWC once here rather than in every warp (grid_sample reads NHWC 3-5x faster).
+            out.append(feats.contiguous(memory_format=torch.channels_last) if channels_last
+                       else feats)
         return out
 
     def estimate_level(self, inputs: LevelInputs, hypotheses: torch.Tensor) -> LevelOutput:
