@@ -45,6 +45,8 @@ def train_command(
     checkpoint_minutes: Annotated[float, typer.Option("--checkpoint-minutes", min=0.1)] = 5.0,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/last.pt.")] = False,
+    init: Annotated[Path | None, typer.Option(
+        "--init", help="Start from these weights (the shipped ones, say); new optimizer.")] = None,
     max_minutes: Annotated[float | None, typer.Option(
         "--max-minutes", min=0.1, help="Stop after this wall time (checkpoint saved).")] = None,
     project: Annotated[Path | None, typer.Option(
@@ -76,8 +78,10 @@ def train_command(
         levels=levels, num_views=views, size=_parse_size(size), precision=precision,
         checkpoint_minutes=checkpoint_minutes, val_every=val_every, val_scenes=val_scenes,
         seed=seed, device=device, train_scenes=scenes, network=NetworkConfig(),
-        max_minutes=max_minutes,
+        max_minutes=max_minutes, init_weights=init,
     )
+    if init is not None and not init.is_file():
+        raise InputError(f"--init {init} is not a file.")
     _add_real_data(cache, _parse_size(size), project, gt_depth, gt_scale, mvsnet)
     with make_progress() as progress:
         task = progress.add_task("training", total=iterations, status="")

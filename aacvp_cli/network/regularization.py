@@ -10,6 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from aacvp_cli.network.guarded_conv3d import conv3d
+
 
 class ConvBnReLU3d(nn.Sequential):
     """Conv3d 3x3x3 (no bias) + BatchNorm3d + ReLU."""
@@ -21,6 +23,9 @@ class ConvBnReLU3d(nn.Sequential):
             nn.ReLU(inplace=True),
         )
 
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self[2](self[1](conv3d(self[0], x)))
+
 
 class DeconvBnReLU3d(nn.Sequential):
     """ConvTranspose3d 3x3x3 stride 2 (no bias) + BatchNorm3d + ReLU: doubles D, H, W."""
@@ -31,6 +36,9 @@ class DeconvBnReLU3d(nn.Sequential):
             nn.BatchNorm3d(c_out),
             nn.ReLU(inplace=True),
         )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self[2](self[1](conv3d(self[0], x)))
 
 
 class CostRegularizer(nn.Module):
@@ -60,18 +68,11 @@ class CostRegularizer(nn.Module):
             volume = F.pad(volume, (0, pads[0], 0, pads[1], 0, pads[2]), mode="replicate")
         skip0 = self.conv0a(self.conv0(volume))
         skip1 = self.conv2a(self.conv2(self.conv1(skip0)))
-        x = self.conv3(skip1)
-        if torch.is_grad_enabled() and torch.is_autocast_enabled(x.device.type):
-            # oneDNN's bfloat16 weight gradient of these 64 -> 64 convolutions on the quarter
-            # grid is intermittently non-finite on CPU (torch 2.13); they hold a small share of
-            # the FLOPs, so training runs them in float32. Inference (no autograd) stays bf16.
-            with torch.autocast(x.device.type, enabled=False):
-                x = self.conv4a(self.conv4(x.float()))
-        else:
-            x = self.conv4a(self.conv4(x))
+        # bf16 CPU training: every convolution checks its weight gradient (guarded_conv3d).
+        x = self.conv4a(self.conv4(self.conv3(skip1)))
         x = skip1 + self.conv5(x)
         x = skip0 + self.conv6(x)
-        return self.prob(x)[:, 0, :d, :h, :w]
+        return conv3d(self.prob, x)[:, 0, :d, :h, :w]
 
 
 def fold_batchnorm(module: nn.Module) -> nn.Module:

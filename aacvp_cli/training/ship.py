@@ -26,10 +26,10 @@ def ship(checkpoint: Path, out: Path = DEFAULT_WEIGHTS) -> dict:
     """
     payload = read_checkpoint(checkpoint)
     model = model_from_payload(payload, Path(checkpoint))
-    extra = {key: payload.get(key) for key in ("iteration", "metrics", "train_config")}
+    keys = ("iteration", "init_iterations", "metrics", "train_config")
+    extra = {key: payload.get(key) for key in keys}
     save_checkpoint(out, model, extra)
-    return {**{k: extra[k] for k in ("iteration", "metrics")}, "sha256": file_sha256(out),
-            "path": str(out)}
+    return {**{k: extra[k] for k in keys[:3]}, "sha256": file_sha256(out), "path": str(out)}
 
 
 if __name__ == "__main__":

@@ -28,7 +28,8 @@ from aacvp_cli.data.datasets import (
     load_scene_arrays,
     make_sample,
 )
-from aacvp_cli.network.checkpoint import read_checkpoint, save_checkpoint
+from aacvp_cli.errors import AacvpError, InputError
+from aacvp_cli.network.checkpoint import model_from_payload, read_checkpoint, save_checkpoint
 from aacvp_cli.network.model import AACVPMVSNet
 from aacvp_cli.training.losses import depth_metrics, depth_pyramid, multilevel_loss
 
@@ -38,6 +39,8 @@ VALIDATION_SEED = 1_000_000
 #: AbsRel was used first; it swings with a few near pixels of large relative error, so it
 #: picked iteration 500 over iterations with a 10 % lower loss and a better within-1 % share.
 BEST_KEY = "loss"
+#: Consecutive skipped (non-finite) steps after which training stops instead of spinning.
+MAX_SKIPPED_STEPS = 25
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,7 @@ class TrainConfig:
     val_scenes: int = 16
     train_scenes: int = 2000
     max_minutes: float | None = None  # stop (and save) after this wall time
+    init_weights: Path | None = None  # start a new run from these weights (fresh optimizer)
     seed: int = 0
     device: str = "cpu"
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -68,6 +72,7 @@ class TrainConfig:
     def to_json(self) -> str:
         data = asdict(self)
         data["out_dir"], data["cache_dir"] = str(self.out_dir), str(self.cache_dir)
+        data["init_weights"] = str(self.init_weights) if self.init_weights else None
         return json.dumps(data, indent=2)
 
 
@@ -122,8 +127,25 @@ class Trainer:
         self.iteration, self.best = 0, float("inf")
         self.rng = np.random.default_rng(cfg.seed)
         self.train_paths: list[Path] = []
+        #: Iterations the ``--init`` weights had already been trained for (0 without).
+        self.init_iterations = 0
         if resume and (Path(cfg.out_dir) / "last.pt").exists():
             self._load(Path(cfg.out_dir) / "last.pt")
+        elif cfg.init_weights is not None:
+            self._init_from(Path(cfg.init_weights))
+
+    def _init_from(self, path: Path) -> None:
+        """Warm start: the model weights of ``path``; optimizer, schedule and counter fresh."""
+        payload = read_checkpoint(path)
+        model = model_from_payload(payload, path, self.cfg.network)
+        if model.config != self.cfg.network:
+            raise InputError(f"--init {path} was trained with network {model.config.to_dict()}, "
+                             "not the one this run trains; it cannot start this run.")
+        self.model.load_state_dict(model.state_dict())
+        self.init_iterations = int(payload.get("iteration") or 0) + int(
+            payload.get("init_iterations") or 0)
+        log.info("initialised from %s (%d iterations before this run)", path,
+                 self.init_iterations)
 
     def _load(self, path: Path) -> None:
         payload = read_checkpoint(path)
@@ -134,6 +156,7 @@ class Trainer:
         if payload.get("best_key", "abs_rel") != BEST_KEY:  # chosen by another metric before
             self.best = float("inf")
         self.rng.bit_generator.state = payload["rng"]
+        self.init_iterations = int(payload.get("init_iterations") or 0)
         log.info("resumed from %s at iteration %d", path, self.iteration)
 
     def save(self, name: str = "last.pt", metrics: dict | None = None) -> Path:
@@ -141,6 +164,7 @@ class Trainer:
         save_checkpoint(path, self.model, {
             "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
             "iteration": self.iteration, "best": self.best, "best_key": BEST_KEY,
+            "init_iterations": self.init_iterations,
             "rng": self.rng.bit_generator.state,
             "train_config": json.loads(self.cfg.to_json()), "metrics": metrics or {},
         })
@@ -246,6 +270,7 @@ def _loop(trainer: Trainer, cfg: TrainConfig, val_paths: list[Path],
         log.info("waiting for the scene cache (%d scenes)", len(trainer.train_paths))
         time.sleep(10)
     last_save = started = time.monotonic()
+    skipped = 0
     while trainer.iteration < cfg.iterations:
         if cfg.max_minutes is not None and time.monotonic() - started > 60 * cfg.max_minutes:
             log.info("--max-minutes reached at iteration %d", trainer.iteration)
@@ -255,6 +280,12 @@ def _loop(trainer: Trainer, cfg: TrainConfig, val_paths: list[Path],
                    "loss": info["loss"], "lr": info["lr"], "seconds": info["seconds"],
                    "abs_rel": "", "within_1pct": "", "scenes": len(trainer.train_paths)})
         updated = math.isfinite(info["loss"])
+        skipped = 0 if updated else skipped + 1
+        if skipped >= MAX_SKIPPED_STEPS:
+            trainer.save()
+            raise AacvpError(
+                f"{skipped} training steps in a row had a non-finite loss or gradient "
+                f"(iteration {trainer.iteration}); try --precision fp32 or a lower --lr.")
         if updated and (trainer.iteration % cfg.val_every == 0
                         or trainer.iteration == cfg.iterations):
             metrics = validate(trainer.model, val_paths, cfg, trainer.device)

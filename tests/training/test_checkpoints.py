@@ -2,8 +2,14 @@
 
 import csv
 
+import pytest
 import torch
 
+from aacvp_cli.config import NetworkConfig
+from aacvp_cli.errors import AacvpError, InputError
+from aacvp_cli.network.checkpoint import load_model, save_checkpoint
+from aacvp_cli.network.model import AACVPMVSNet
+from aacvp_cli.training.ship import ship
 from aacvp_cli.training.train import BEST_KEY, TrainConfig, Trainer, train
 
 
@@ -32,3 +38,38 @@ def test_best_checkpoint_is_the_lowest_validation_loss_and_resume_continues(tmp_
     last["best"] = 0.001
     torch.save(last, tmp_path / "run" / "last.pt")
     assert Trainer(_config(tmp_path, 3), resume=True).best == float("inf")
+
+
+def test_init_starts_a_new_run_from_weights_with_a_fresh_optimizer(tmp_path):
+    train(_config(tmp_path, 2), min_scenes=2)
+    weights = tmp_path / "shipped.pt"
+    ship(tmp_path / "run" / "last.pt", weights)
+    cfg = TrainConfig(**{**_config(tmp_path, 3).__dict__, "out_dir": tmp_path / "warm",
+                         "init_weights": weights})
+    warm = Trainer(cfg)
+    assert warm.iteration == 0 and warm.init_iterations == 2  # the count before this run
+    assert warm.optimizer.state_dict()["state"] == {}
+    source = load_model(weights).state_dict()
+    for key, value in warm.model.state_dict().items():
+        assert torch.equal(value, source[key]), key
+    train(cfg, min_scenes=2)  # the total count travels with the new run's checkpoints
+    assert torch.load(tmp_path / "warm" / "last.pt", weights_only=False)["init_iterations"] == 2
+    assert Trainer(cfg, resume=True).init_iterations == 2
+
+
+def test_init_with_weights_of_another_network_is_refused(tmp_path):
+    other = NetworkConfig(**{**NetworkConfig().to_dict(), "groups": 8})
+    save_checkpoint(tmp_path / "other.pt", AACVPMVSNet(other))
+    cfg = TrainConfig(**{**_config(tmp_path, 1).__dict__, "init_weights": tmp_path / "other.pt"})
+    with pytest.raises(InputError, match="cannot start this run"):
+        Trainer(cfg)
+
+
+def test_training_stops_when_every_step_is_skipped(tmp_path, monkeypatch):
+    cfg = _config(tmp_path, 100)
+    monkeypatch.setattr(Trainer, "step", lambda self: {
+        "iteration": self.iteration, "loss": float("nan"), "levels": [], "lr": 1e-3,
+        "seconds": 0.0})
+    with pytest.raises(AacvpError, match="non-finite"):
+        train(cfg, min_scenes=2)
+    assert (tmp_path / "run" / "last.pt").exists()

@@ -13,8 +13,8 @@ def test_ship_keeps_the_model_and_the_record_drops_the_optimizer(tmp_path, monke
     torch.set_num_threads(1)
     model = random_model(seed=2)
     source, out = tmp_path / "best.pt", tmp_path / "shipped.pt"
-    extra = {"iteration": 7, "metrics": {"abs_rel": 0.1}, "train_config": {"lr": 1e-3},
-             "optimizer": {"state": {}, "param_groups": []}}
+    extra = {"iteration": 7, "init_iterations": 1502, "metrics": {"abs_rel": 0.1},
+             "train_config": {"lr": 1e-3}, "optimizer": {"state": {}, "param_groups": []}}
     save_checkpoint(source, model, extra)
     loads = []
     real_load = torch.load
@@ -22,10 +22,11 @@ def test_ship_keeps_the_model_and_the_record_drops_the_optimizer(tmp_path, monke
     record = ship_module.ship(source, out)
     assert loads == [source]
     monkeypatch.undo()
-    assert record == {"iteration": 7, "metrics": {"abs_rel": 0.1}, "sha256": file_sha256(out),
-                      "path": str(out)}
+    assert record == {"iteration": 7, "init_iterations": 1502, "metrics": {"abs_rel": 0.1},
+                      "sha256": file_sha256(out), "path": str(out)}
     shipped = read_checkpoint(out)
     assert "optimizer" not in shipped and shipped["train_config"] == {"lr": 1e-3}
+    assert shipped["init_iterations"] == 1502  # a warm-started run keeps the total count
     expected = model.state_dict()
     for key, value in load_model(out).state_dict().items():
         assert torch.equal(value, expected[key]), key

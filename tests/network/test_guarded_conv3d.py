@@ -1,0 +1,78 @@
+"""Guarded bf16 3D convolutions: same gradients as autograd, and a NaN weight gradient repaired."""
+
+import pytest
+import torch
+from torch import nn
+
+from aacvp_cli.network import guarded_conv3d
+from aacvp_cli.network.guarded_conv3d import conv3d
+from aacvp_cli.network.regularization import CostRegularizer
+
+
+def _grads(module, x, guarded):
+    module.zero_grad()
+    x = x.clone().requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = conv3d(module, x) if guarded else module(x)
+    (y.float() ** 2).sum().backward()
+    return y.float(), x.grad, module.weight.grad.clone()
+
+
+@pytest.mark.parametrize("module", [
+    nn.Conv3d(8, 16, 3, stride=2, padding=1, bias=False),
+    nn.Conv3d(8, 4, 3, padding=1),
+    nn.ConvTranspose3d(8, 4, 3, stride=2, padding=1, output_padding=1, bias=False),
+])
+def test_guarded_convolution_matches_autograd(module):
+    torch.manual_seed(0)
+    x = torch.randn(3, 8, 4, 12, 16)
+    y_ref, gx_ref, gw_ref = _grads(module, x, guarded=False)
+    y, gx, gw = _grads(module, x, guarded=True)
+    assert torch.allclose(y, y_ref, rtol=1e-2, atol=1e-2)
+    assert torch.allclose(gx.float(), gx_ref.float(), rtol=2e-2, atol=2e-2)
+    assert (gw - gw_ref).norm() / gw_ref.norm() < 2e-2
+
+
+def test_a_non_finite_weight_gradient_is_recomputed_per_sample_and_remembered(monkeypatch):
+    torch.manual_seed(0)
+    module = nn.Conv3d(8, 16, 3, padding=1, bias=False)
+    x = torch.randn(2, 8, 4, 12, 16)
+    _, _, gw_ref = _grads(module, x, guarded=False)
+    real = guarded_conv3d._weight_grad
+    levels = []
+
+    def batched_gives_nan(grad_out, inp, weight, params, level):
+        levels.append(level)
+        result = real(grad_out, inp, weight, params, level)
+        return result * float("nan") if level == 0 else result
+
+    monkeypatch.setattr(guarded_conv3d, "_weight_grad", batched_gives_nan)
+    monkeypatch.setattr(guarded_conv3d, "_START_LEVEL", {})
+    _, _, gw = _grads(module, x, guarded=True)
+    assert levels == [0, 1]  # the batched result failed, the per-sample one was used
+    assert torch.isfinite(gw).all() and (gw - gw_ref).norm() / gw_ref.norm() < 2e-2
+    levels.clear()
+    _grads(module, x, guarded=True)
+    assert levels == [1]  # remembered for this shape: no second failing batched kernel
+
+
+def test_inference_and_float32_take_the_plain_module():
+    module = nn.Conv3d(4, 4, 3, padding=1)
+    x = torch.randn(1, 4, 4, 8, 8)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not guarded_conv3d.needs_guard(x)
+    assert not guarded_conv3d.needs_guard(x.requires_grad_())  # no autocast
+    assert torch.equal(conv3d(module, x), module(x))
+
+
+def test_regularizer_trains_with_finite_gradients_at_the_training_batch_shape():
+    # The shape at which oneDNN's AMX bf16 weight-gradient kernel returned NaN (batch 4,
+    # 160x128, 8 hypotheses): every parameter gradient must be finite on any CPU.
+    torch.manual_seed(0)
+    torch.set_num_threads(2)
+    reg = CostRegularizer(4).train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        logits = reg(torch.randn(4, 4, 8, 128, 160))
+    (logits.float() ** 2).mean().backward()
+    bad = [n for n, p in reg.named_parameters() if not torch.isfinite(p.grad).all()]
+    assert bad == []
