@@ -11,6 +11,8 @@ import json
 import logging
 import math
 import multiprocessing as mp
+import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -252,15 +254,33 @@ def train(cfg: TrainConfig, resume: bool = False,
     val_paths = prepare_validation(cfg)
     trainer = Trainer(cfg, resume)
     generator = start_generator(cfg)
+    previous = _stop_on_sigterm()
     try:
         _loop(trainer, cfg, val_paths, on_step, min_scenes)
     except KeyboardInterrupt:
         trainer.save()
         raise
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
         if generator is not None and generator.is_alive():
             generator.terminate()
     return out / "best.pt"
+
+
+def _stop_on_sigterm():
+    """Make SIGTERM stop training like Ctrl-C (``last.pt`` saved); returns the old handler.
+
+    A run started in the background (``nohup aacvp train ... &``) ignores SIGINT, so ``kill``
+    (SIGTERM) is how it is stopped. None when not in the main thread (no handler installed).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, interrupt)
 
 
 def _loop(trainer: Trainer, cfg: TrainConfig, val_paths: list[Path],

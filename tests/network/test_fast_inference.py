@@ -16,18 +16,12 @@ from aacvp_cli.network.fast_layers import (
 )
 from aacvp_cli.network.model import AACVPMVSNet
 from aacvp_cli.network.regularization import ConvBnReLU3d
+from tests.inference.helpers import random_model
 from tests.network.helpers import sideways_batch
 
 
 def _model() -> AACVPMVSNet:
-    torch.manual_seed(0)
-    model = AACVPMVSNet()
-    for module in model.modules():  # non-trivial BatchNorm statistics, so folding matters
-        if isinstance(module, torch.nn.BatchNorm3d):
-            module.running_mean.uniform_(-0.3, 0.3)
-            module.running_var.uniform_(0.5, 2.0)
-            module.weight.data.uniform_(0.5, 1.5)
-    return model.eval()
+    return random_model(seed=0)  # non-trivial BatchNorm statistics, so folding matters
 
 
 def _inputs(h=48, w=72, v=3):

@@ -1,6 +1,11 @@
 """best.pt follows the validation loss; resuming continues the count and re-judges old bests."""
 
 import csv
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 import torch
@@ -73,3 +78,30 @@ def test_training_stops_when_every_step_is_skipped(tmp_path, monkeypatch):
     with pytest.raises(AacvpError, match="non-finite"):
         train(cfg, min_scenes=2)
     assert (tmp_path / "run" / "last.pt").exists()
+
+
+def test_sigterm_saves_the_last_checkpoint(tmp_path):
+    # A background run (nohup ... &) ignores SIGINT; `kill` must still save last.pt.
+    cfg = _config(tmp_path, 100000)
+    train(_config(tmp_path, 1), min_scenes=2)  # the cache, so the child starts training at once
+    script = (
+        "import signal, sys; from pathlib import Path\n"
+        "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+        "from aacvp_cli.training.train import TrainConfig, train\n"
+        f"cfg = TrainConfig(out_dir=Path({str(cfg.out_dir)!r}), cache_dir=Path("
+        f"{str(cfg.cache_dir)!r}), iterations=100000, batch_size=1, size=(32, 24), "
+        "scene_views=3, val_every=100000, val_scenes=1, train_scenes=2, "
+        "checkpoint_minutes=100, precision='fp32')\n"
+        "try:\n    train(cfg, resume=True, min_scenes=2)\nexcept KeyboardInterrupt:\n"
+        "    sys.exit(130)\n")
+    log = cfg.out_dir / "train_log.csv"
+    rows_before = len(log.read_text().splitlines())
+    child = subprocess.Popen([sys.executable, "-c", script], env={**os.environ,
+                             "OMP_NUM_THREADS": "1"})
+    deadline = time.monotonic() + 120
+    while len(log.read_text().splitlines()) < rows_before + 3 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    child.send_signal(signal.SIGTERM)
+    assert child.wait(timeout=60) == 130
+    saved = torch.load(cfg.out_dir / "last.pt", weights_only=False)
+    assert saved["iteration"] >= 3  # more than the 1 of the first run: saved on the way out
