@@ -73,6 +73,7 @@ def reconstruct_all(scenes: list[Path], work: Path, mode: str) -> list[Path]:
 def exact_surface(scene_dir: Path, step: int = 2) -> tuple[np.ndarray, float]:
     """(N, 3) world points of every exact depth map (metres), and their median depth."""
     from aacvp_cli.data.gt_depth import read_gt_depth
+    from aacvp_cli.geometry.camera import transform, unproject
     from aacvp_cli.scene.colmap import load_scene
 
     scene = load_scene(scene_dir)  # synthetic projects are in metres, like their gt_depth
@@ -80,27 +81,26 @@ def exact_surface(scene_dir: Path, step: int = 2) -> tuple[np.ndarray, float]:
     for view in scene.views:
         depth = read_gt_depth(scene_dir, view.name)[::step, ::step]
         ys, xs = np.nonzero(depth > 0)
-        z = depth[ys, xs]
-        pixels = np.stack([(xs * step + 0.5) * z, (ys * step + 0.5) * z, z])
-        cam = np.linalg.inv(view.K) @ pixels
-        world = view.world_from_cam[:3, :3] @ cam + view.world_from_cam[:3, 3:]
-        parts.append(world.T)
+        z = depth[ys, xs].astype(np.float64)
+        uv = np.stack([xs * step + 0.5, ys * step + 0.5], axis=1)  # pixel centres (COLMAP)
+        parts.append(transform(unproject(uv, z, view.K), view.world_from_cam))
         depths.append(z)
     return np.concatenate(parts), float(np.median(np.concatenate(depths)))
 
 
 def score(cloud: Path, surface: np.ndarray, tol: float) -> dict:
     """Precision, recall and F of ``cloud`` against ``surface`` at distance ``tol``."""
-    from aacvp_cli.evaluation.cloud import nearest_distances
+    from aacvp_cli.evaluation.cloud import CloudResult, nearest_distances
     from aacvp_cli.io.ply import read_ply
 
     xyz = read_ply(cloud).xyz.astype(np.float64)
     if len(xyz) == 0:
         return {"points": 0, "precision": 0.0, "recall": 0.0, "f": 0.0}
-    precision = float(np.mean(nearest_distances(xyz, surface) < tol))
-    recall = float(np.mean(nearest_distances(surface, xyz) < tol))
-    f = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
-    return {"points": len(xyz), "precision": precision, "recall": recall, "f": f}
+    summary = CloudResult(accuracy=nearest_distances(xyz, surface),
+                          completeness=nearest_distances(surface, xyz),
+                          threshold=tol, max_dist=None).summary()
+    return {"points": len(xyz), "precision": summary["precision"],
+            "recall": summary["recall"], "f": summary["f_score"]}
 
 
 def sweep(scenes, runs_by_mode, work: Path, tol: float) -> list[dict]:

@@ -13,7 +13,14 @@ from torch import nn
 from aacvp_cli.network.guarded_conv3d import conv3d
 
 
-class ConvBnReLU3d(nn.Sequential):
+class _GuardedConvBnReLU(nn.Sequential):
+    """(convolution, BatchNorm3d, ReLU) whose convolution goes through ``guarded_conv3d``."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self[2](self[1](conv3d(self[0], x)))
+
+
+class ConvBnReLU3d(_GuardedConvBnReLU):
     """Conv3d 3x3x3 (no bias) + BatchNorm3d + ReLU."""
 
     def __init__(self, c_in: int, c_out: int, stride: int = 1):
@@ -23,11 +30,8 @@ class ConvBnReLU3d(nn.Sequential):
             nn.ReLU(inplace=True),
         )
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self[2](self[1](conv3d(self[0], x)))
 
-
-class DeconvBnReLU3d(nn.Sequential):
+class DeconvBnReLU3d(_GuardedConvBnReLU):
     """ConvTranspose3d 3x3x3 stride 2 (no bias) + BatchNorm3d + ReLU: doubles D, H, W."""
 
     def __init__(self, c_in: int, c_out: int):
@@ -36,9 +40,6 @@ class DeconvBnReLU3d(nn.Sequential):
             nn.BatchNorm3d(c_out),
             nn.ReLU(inplace=True),
         )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self[2](self[1](conv3d(self[0], x)))
 
 
 class CostRegularizer(nn.Module):
