@@ -47,6 +47,9 @@ class FusionConfig:
     """Geometric-consistency fusion of the depth maps on disk (``aacvp fuse``).
 
     min_conf: pixels with a lower confidence are not used (as seeds nor as support);
+    min_texture: nor pixels whose grey level varies less than this (standard deviation over
+    5 x 5 pixels, grey levels 0-255; 0: off); max_color_diff: a neighbour agrees only if its
+    (3 x 3-smoothed) grey level of the point is within this of the reference's (None: off);
     max_reproj: largest round-trip reprojection error in reference pixels of a consistent
     neighbour; max_depth_diff: largest relative depth difference of that round trip;
     min_views: consistent neighbours a pixel needs (lowered, with a warning, when fewer
@@ -58,6 +61,8 @@ class FusionConfig:
     """
 
     min_conf: float = 0.1
+    min_texture: float = 1.5
+    max_color_diff: float | None = None
     max_reproj: float = 1.0
     max_depth_diff: float = 0.01
     min_views: int = 3

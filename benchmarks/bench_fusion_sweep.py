@@ -43,6 +43,11 @@ def settings(defaults) -> list[tuple[str, dict]]:
              if v != defaults.max_reproj]
     rows += [(f"--min-conf {v:g}", {"min_conf": v}) for v in (0.0, 0.3, 0.5, 0.7, 0.9)
              if v != defaults.min_conf]
+    rows += [(f"--min-texture {v:g}", {"min_texture": v}) for v in (0.0, 1.5, 3.0)
+             if v != defaults.min_texture]
+    rows += [(f"--max-color-diff {v:g}", {"max_color_diff": v}) for v in (10.0, 20.0, 40.0)
+             if v != defaults.max_color_diff]
+    rows += [("--min-texture 3 --max-color-diff 10", {"min_texture": 3.0, "max_color_diff": 10.0})]
     return rows
 
 

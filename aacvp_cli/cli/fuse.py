@@ -25,6 +25,17 @@ CloudOutOpt = Annotated[
 MinConfOpt = Annotated[
     float, typer.Option("--min-conf", help="Pixels with a lower confidence are not used.")
 ]
+MinTextureOpt = Annotated[
+    float, typer.Option("--min-texture", help="Pixels whose grey level varies less than this "
+                        "over 5x5 pixels (standard deviation, 0-255) are not used: plain "
+                        "backgrounds and walls, where depth is a guess. 0: off.")
+]
+MaxColorDiffOpt = Annotated[
+    float | None, typer.Option("--max-color-diff", help="A neighbour agrees only if it sees "
+                               "the point within this many grey levels (0-255) of the "
+                               "reference: catches depth that bleeds over outlines. Default: "
+                               "off.")
+]
 NeighboursOpt = Annotated[
     int, typer.Option("--num-neighbours", help="Neighbour views checked per image (best "
                       "covisibility first).")
@@ -59,6 +70,8 @@ def fuse_command(
     run: RunOpt = None,
     images: ImagesOpt = None,
     min_conf: MinConfOpt = 0.1,
+    min_texture: MinTextureOpt = 1.5,
+    max_color_diff: MaxColorDiffOpt = None,
     max_reproj: Annotated[float, typer.Option("--max-reproj", help="Largest round-trip "
                           "reprojection error in pixels.")] = 1.0,
     max_depth_diff: Annotated[float, typer.Option("--max-depth-diff", help="Largest relative "
@@ -82,7 +95,9 @@ def fuse_command(
     """
     from aacvp_cli.config import FusionConfig
 
-    config = FusionConfig(min_conf=min_conf, max_reproj=max_reproj, max_depth_diff=max_depth_diff,
+    config = FusionConfig(min_conf=min_conf, min_texture=min_texture,
+                          max_color_diff=max_color_diff, max_reproj=max_reproj,
+                          max_depth_diff=max_depth_diff,
                           min_views=min_views, num_neighbours=num_neighbours, voxel=voxel,
                           mask_dir=None if mask_dir is None else str(mask_dir),
                           filtered_depth=filtered_depth, preview=preview)

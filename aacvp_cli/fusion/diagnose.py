@@ -1,6 +1,7 @@
 """Counters of a fusion run, and the message that says why a result is empty.
 
-The counters follow a pixel through the filters (depth, confidence, mask, consistency). For
+The counters follow a pixel through the filters (depth, confidence, texture, mask,
+consistency). For
 the consistency test a bounded subsample of seeds keeps its per-neighbour errors, so that an
 empty result can name the threshold that removed everything and suggest a value that keeps
 points (found by re-running the test on the subsample with one threshold relaxed).
@@ -25,6 +26,7 @@ class FusionStats:
     pixels: int = 0
     with_depth: int = 0
     confident: int = 0
+    textured: int = 0
     unmasked: int = 0
     seeds: int = 0
     points: int = 0
@@ -38,7 +40,8 @@ class FusionStats:
         self.pixels += loaded.view.width * loaded.view.height
         self.with_depth += loaded.counts[0]
         self.confident += loaded.counts[1]
-        self.unmasked += loaded.counts[2]
+        self.textured += loaded.counts[2]
+        self.unmasked += loaded.counts[3]
         self.max_conf = max(self.max_conf, loaded.max_conf)
 
     def add_fused(self, fused) -> None:
@@ -59,7 +62,8 @@ class FusionStats:
         self.samples, self._rows = [(err2[pick], rel[pick])], MAX_SAMPLES
 
     def to_dict(self) -> dict:
-        keys = ("pixels", "with_depth", "confident", "unmasked", "seeds", "points", "max_agree")
+        keys = ("pixels", "with_depth", "confident", "textured", "unmasked", "seeds", "points",
+                "max_agree")
         return {k: int(getattr(self, k)) for k in keys}
 
 
@@ -121,9 +125,13 @@ def _suggestions(stats: FusionStats, reproj: float, depth_diff: float, min_views
     return sorted(found, key=lambda item: -item[2])
 
 
-def empty_message(stats: FusionStats, min_conf: float, reproj: float, depth_diff: float,
-                  min_views: int, mask_dir: str | None) -> str:
-    """One sentence: which filter removed every pixel, and what to try instead."""
+def empty_message(stats: FusionStats, config, min_views: int) -> str:
+    """One sentence: which filter removed every pixel, and what to try instead.
+
+    ``config`` is the run's :class:`~aacvp_cli.config.FusionConfig`; ``min_views`` the value
+    used (it may have been lowered for a small project).
+    """
+    min_conf, reproj, depth_diff = config.min_conf, config.max_reproj, config.max_depth_diff
     if stats.with_depth == 0:
         return ("The depth maps hold no depth (every pixel is 0 or NaN); rerun `aacvp depth` "
                 "for these images.")
@@ -131,11 +139,18 @@ def empty_message(stats: FusionStats, min_conf: float, reproj: float, depth_diff
         suggest = float(f"{stats.max_conf * 0.5:.2g}")
         return (f"--min-conf {min_conf:g} removed every pixel (the highest confidence is "
                 f"{stats.max_conf:.3g}); try --min-conf {suggest:g}.")
+    if stats.textured == 0:
+        return (f"--min-texture {config.min_texture:g} removed every pixel (the images vary "
+                "less than that); try --min-texture 0.")
     if stats.unmasked == 0:
-        return (f"The masks in --mask-dir {mask_dir} removed every pixel; masks keep their white "
-                "pixels, check that they are not inverted.")
+        return (f"The masks in --mask-dir {config.mask_dir} removed every pixel; masks keep their "
+                "white pixels, check that they are not inverted.")
+    if config.max_color_diff is not None:
+        depth_diff_text = f"{depth_diff:g}, --max-color-diff {config.max_color_diff:g}"
+    else:
+        depth_diff_text = f"{depth_diff:g}"
     head = (f"No pixel passed the consistency check (--max-reproj {reproj:g}, --max-depth-diff "
-            f"{depth_diff:g}, --min-views {min_views}; at most {stats.max_agree} neighbours "
+            f"{depth_diff_text}, --min-views {min_views}; at most {stats.max_agree} neighbours "
             "agreed with one pixel)")
     found = _suggestions(stats, reproj, depth_diff, min_views)
     if not found:

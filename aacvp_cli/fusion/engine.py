@@ -1,7 +1,14 @@
 """Fuse one reference view with its neighbours: consistent pixels become averaged points.
 
 Every reference pixel with a depth that no earlier reference has fused yet (a *seed*) is
-checked against each neighbour (:func:`aacvp_cli.geometry.consistency.round_trip`). A seed
+checked against each neighbour (:func:`aacvp_cli.geometry.consistency.round_trip`); with
+``max_color_diff`` set, a neighbour also has to see the point in (nearly) the same grey level:
+the 3 x 3-smoothed grey of the reference pixel and of the neighbour pixel it lands in differ by
+at most that many grey levels (0-255). Depth that bleeds over an object's outline is consistent
+between nearby views but puts background colour on object depth, which this test sees. The
+same test also vetoes: a seed that more than :data:`MAX_PHOTO_VETOES` neighbours should see
+(in their image, nothing clearly nearer in their depth map) in another grey level floats in
+front of what they saw, and is dropped however many others agree. A seed
 agreed with by at least ``min_views`` neighbours becomes one point: the mean of its own 3D
 point and the agreeing neighbours' points, coloured by the mean of their pixels, with the
 reference's local-plane normal. The agreeing neighbour pixels are returned as *marks*, so they
@@ -25,17 +32,23 @@ from aacvp_cli.geometry.consistency import errors, lift_pixels, pair_geometry, r
 
 #: Seeds checked at once (temporaries: about 100 bytes per seed and neighbour).
 CHUNK_PIXELS = 1 << 18
+#: With the photometric test, a seed is dropped when more neighbours than this should see it
+#: (it projects into their image and their depth has nothing clearly in front of it) but see
+#: another grey level (chosen on templeRing: 0-4 tried, see benchmarks/results_fusion_sweep.md).
+MAX_PHOTO_VETOES = 2
 #: Seeds per chunk whose per-neighbour errors are kept for the empty-result diagnosis.
 SAMPLES_PER_CHUNK = 64
 
 
 @dataclass
 class Thresholds:
-    """The consistency test: reprojection (pixels), relative depth, agreeing neighbours."""
+    """The consistency test: reprojection (pixels), relative depth, agreeing neighbours, and
+    (None: not tested) the largest grey-level difference of a neighbour's view of the point."""
 
     max_reproj: float
     max_depth_diff: float
     min_views: int
+    max_color_diff: float | None = None
 
 
 @dataclass
@@ -75,13 +88,23 @@ def _check_chunk(ref: LoadedView, neighbours, geometries, seeds, thresholds: Thr
     acc = [uv[0] * d0, uv[1] * d0, d0.clone()]
     tolerance = d0 * thresholds.max_depth_diff
     count = torch.zeros(len(seeds), dtype=torch.int32, device=d0.device)
+    vetoes = torch.zeros_like(count)
     trips, err2, rel = [], [], []
     rows = torch.arange(0, len(seeds), max(1, len(seeds) // SAMPLES_PER_CHUNK),
                         device=d0.device)
+    grey = None if thresholds.max_color_diff is None else ref.grey.index_select(0, seeds)
     for neighbour, geometry in zip(neighbours, geometries, strict=True):
         size = (neighbour.view.width, neighbour.view.height)
         trip = round_trip(points, uv, d0, geometry, neighbour.padded, size,
                           thresholds.max_reproj, tolerance)
+        if grey is not None:
+            seen = neighbour.grey.index_select(0, trip.padded)
+            differs = seen.sub_(grey).abs_() > thresholds.max_color_diff
+            trip.consistent &= ~differs
+            # The neighbour should see the point: nothing in its depth map is clearly nearer.
+            clear = (trip.src_depth == 0) | (
+                trip.src_depth > trip.src_z * (1 - thresholds.max_depth_diff))
+            vetoes += differs & clear & trip.inside
         count += trip.consistent
         weight = trip.consistent.to(d0.dtype)
         for total, part in zip(acc, trip.uvw, strict=True):
@@ -90,7 +113,7 @@ def _check_chunk(ref: LoadedView, neighbours, geometries, seeds, thresholds: Thr
         sample = errors(trip, d0, rows)
         err2.append(sample[0])
         rel.append(sample[1])
-    kept = (count >= thresholds.min_views).nonzero().squeeze(1)
+    kept = ((count >= thresholds.min_views) & (vetoes <= MAX_PHOTO_VETOES)).nonzero().squeeze(1)
     chosen = seeds.index_select(0, kept)
     color_sum = ref.packed.index_select(0, chosen)
     marks = []

@@ -83,6 +83,10 @@ def _validate(config: FusionConfig) -> None:
         (config.num_neighbours >= config.min_views,
          f"--num-neighbours {config.num_neighbours} is below --min-views {config.min_views}: "
          "no pixel could pass; raise --num-neighbours or lower --min-views."),
+        (config.min_texture >= 0,
+         f"--min-texture must be 0 (off) or positive (got {config.min_texture:g})."),
+        (config.max_color_diff is None or config.max_color_diff > 0,
+         f"--max-color-diff must be positive (got {config.max_color_diff})."),
         (config.voxel is None or config.voxel > 0,
          f"--voxel must be positive (got {config.voxel})."),
         (config.mask_dir is None or Path(config.mask_dir).is_dir(),
@@ -222,9 +226,11 @@ def run_fusion(
     _warn_stale(layout, inputs)
     neighbours = fusion_neighbours(scene, inputs, references, config.num_neighbours)
     min_views = _min_views(config, neighbours)
-    thresholds = Thresholds(config.max_reproj, config.max_depth_diff, min_views)
+    thresholds = Thresholds(config.max_reproj, config.max_depth_diff, min_views,
+                            config.max_color_diff)
     cache = ViewCache(inputs, config.num_neighbours + 2, config.min_conf,
-                      None if config.mask_dir is None else Path(config.mask_dir), device)
+                      None if config.mask_dir is None else Path(config.mask_dir), device,
+                      config.min_texture)
     stats, count, bbox, preview = _fuse_to(target, references, neighbours, cache, thresholds,
                                            layout, config, on_progress)
     result = FusionResult(target, count, bbox, [v.name for v in references], missing,
@@ -247,9 +253,7 @@ def _fuse_to(target, references, neighbours, cache, thresholds, layout, config, 
         raise
     if stats.points == 0:
         sink.writer.abort()
-        raise InputError(empty_message(stats, config.min_conf, config.max_reproj,
-                                       config.max_depth_diff, thresholds.min_views,
-                                       config.mask_dir))
+        raise InputError(empty_message(stats, config, thresholds.min_views))
     count, bbox = sink.writer.close(), sink.bbox.as_tuple()
     if config.voxel is not None:
         count, bbox, renderer = _downsample(raw, target, config, references[0])

@@ -1,5 +1,12 @@
 """What fusion reads: per image its depth grid (size, K), depth, confidence, mask and colours.
 
+Besides the confidence and the mask, a pixel can lose its depth to the *texture floor*: where
+the grey image varies less than ``min_texture`` grey levels (standard deviation over a
+:data:`TEXTURE_WINDOW` square) the match is ambiguous and a network fills in a smooth guess that
+neighbouring views, which guess alike, confirm (a black studio background then becomes a shell
+of points around the object). Every view also carries its grey image, smoothed over 3 x 3 pixels,
+for the photometric part of the consistency test (:mod:`aacvp_cli.fusion.engine`).
+
 The depth stage writes ``depth/<name>.pfm`` and ``confidence/<name>.pfm`` in the *processed*
 grid recorded in ``views.json`` (``extra["processed"] = {"width", "height", "K", "scale"}``);
 without that entry (or without a ``views.json``) a depth map is at the full image size with the
@@ -137,6 +144,22 @@ def fusion_neighbours(scene: Scene, inputs: list[ViewInput], references: list[Vi
     return {s.ref: [i for i in s.sources if i in have][:count] for s in selections}
 
 
+#: Side of the square over which the texture (grey standard deviation) is measured.
+TEXTURE_WINDOW = 5
+
+
+def grey_levels(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) float32 grey levels 0-255 of an (H, W, 3) uint8 RGB image."""
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+
+
+def texture(grey: np.ndarray, window: int = TEXTURE_WINDOW) -> np.ndarray:
+    """(H, W) float32 standard deviation of ``grey`` over a ``window`` square (grey levels)."""
+    mean = cv2.blur(grey, (window, window), borderType=cv2.BORDER_REFLECT)
+    square = cv2.blur(grey * grey, (window, window), borderType=cv2.BORDER_REFLECT)
+    return np.sqrt(np.maximum(square - mean * mean, 0.0))
+
+
 @dataclass
 class LoadedView:
     """One view in memory: usable depth (0 where rejected) and colours in the depth grid.
@@ -144,27 +167,35 @@ class LoadedView:
     Attributes:
         view: its :class:`ViewInput`.
         depth: (H, W) float32 tensor; 0 where there is no depth, the confidence is below
-            ``min_conf`` or the mask rejects the pixel.
+            ``min_conf``, the texture below ``min_texture`` or the mask rejects the pixel.
         colors: (H, W, 3) uint8 tensor.
         padded: ``depth`` with a zero border, flattened (for the consistency lookups).
         packed: the colours in the same padded grid, one int64 a pixel (:func:`pack_colors`).
-        counts: pixels with a depth, then also passing the confidence, then also the mask.
+        grey: the grey levels (0-255) smoothed over 3 x 3 pixels, float32, in the same padded
+            grid (border 0).
+        counts: pixels with a depth, then also passing the confidence, then also the texture
+            floor, then also the mask.
         max_conf: the highest confidence of a pixel with a depth (for error messages).
     """
 
     view: ViewInput
     depth: torch.Tensor
     colors: torch.Tensor
-    counts: tuple[int, int, int]
+    counts: tuple[int, int, int, int]
     max_conf: float
     padded: torch.Tensor | None = None
     packed: torch.Tensor | None = None
+    grey: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.padded is None:
             self.padded = pad_depth(self.depth)
         if self.packed is None:
             self.packed = pack_colors(self.colors)
+        if self.grey is None:
+            grey = cv2.blur(grey_levels(self.colors.cpu().numpy()), (3, 3),
+                            borderType=cv2.BORDER_REFLECT)
+            self.grey = pad_depth(torch.from_numpy(grey).to(self.colors.device))
 
 
 #: Bits per channel of :func:`pack_colors`: sums of up to 8000 colours cannot overflow.
@@ -231,8 +262,11 @@ def read_mask(mask_dir: Path, view: ViewInput) -> np.ndarray | None:
 
 
 def load_view(view: ViewInput, min_conf: float, mask_dir: Path | None, device="cpu",
-              warned: set | None = None) -> LoadedView:
-    """Read one view's depth, confidence, mask and image (resized to the depth grid)."""
+              warned: set | None = None, min_texture: float = 0.0) -> LoadedView:
+    """Read one view's depth, confidence, mask and image (resized to the depth grid).
+
+    Pixels whose :func:`texture` is below ``min_texture`` grey levels lose their depth.
+    """
     warned = set() if warned is None else warned
     depth = _read_map(view.depth_path, view, "depth", warned)
     has_depth = depth > 0
@@ -242,6 +276,12 @@ def load_view(view: ViewInput, min_conf: float, mask_dir: Path | None, device="c
         conf = has_depth.astype(np.float32)
     keep = has_depth & (conf >= min_conf)
     counts = [int(has_depth.sum()), int(keep.sum())]
+    rgb = read_image_rgb(view.image_path, expected_size=view.image_size)
+    if rgb.shape[:2] != (view.height, view.width):
+        rgb = cv2.resize(rgb, (view.width, view.height), interpolation=cv2.INTER_AREA)
+    if min_texture > 0:
+        keep &= texture(grey_levels(rgb)) >= min_texture
+    counts.append(int(keep.sum()))
     if mask_dir is not None:
         mask = read_mask(mask_dir, view)
         if mask is not None:
@@ -251,14 +291,11 @@ def load_view(view: ViewInput, min_conf: float, mask_dir: Path | None, device="c
             log.warning("No mask for %s in %s; keeping all of its pixels.", view.name, mask_dir)
     counts.append(int(keep.sum()))
     max_conf = float(conf[has_depth].max()) if counts[0] else 0.0
-    rgb = read_image_rgb(view.image_path, expected_size=view.image_size)
-    if rgb.shape[:2] != (view.height, view.width):
-        rgb = cv2.resize(rgb, (view.width, view.height), interpolation=cv2.INTER_AREA)
     return LoadedView(
         view=view,
         depth=torch.from_numpy(np.where(keep, depth, 0.0).astype(np.float32)).to(device),
         colors=torch.from_numpy(np.ascontiguousarray(rgb)).to(device),
-        counts=(counts[0], counts[1], counts[2]),
+        counts=(counts[0], counts[1], counts[2], counts[3]),
         max_conf=max_conf,
     )
 
@@ -267,10 +304,11 @@ class ViewCache:
     """Least-recently-used cache of :class:`LoadedView` (memory: ``capacity`` views)."""
 
     def __init__(self, views: list[ViewInput], capacity: int, min_conf: float,
-                 mask_dir: Path | None, device="cpu") -> None:
+                 mask_dir: Path | None, device="cpu", min_texture: float = 0.0) -> None:
         self.views = {v.index: v for v in views}
         self.capacity = max(1, capacity)
         self.min_conf, self.mask_dir, self.device = min_conf, mask_dir, device
+        self.min_texture = min_texture
         self.loads = 0
         self.warned: set = set()
         self._items: OrderedDict[int, LoadedView] = OrderedDict()
@@ -281,7 +319,7 @@ class ViewCache:
             self._items.move_to_end(index)
             return self._items[index]
         item = load_view(self.views[index], self.min_conf, self.mask_dir, self.device,
-                         self.warned)
+                         self.warned, self.min_texture)
         self.loads += 1
         self._items[index] = item
         while len(self._items) > self.capacity:

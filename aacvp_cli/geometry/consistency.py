@@ -67,6 +67,8 @@ class RoundTrip:
             finite everywhere (meaningless where the neighbour has no depth).
         src_depth: the neighbour depth that was read (0: none).
         err2h: squared reprojection error times ``z ** 2``; see :func:`errors`.
+        src_z: the z-depth of the reference point in the neighbour (clamped at ``MIN_Z``).
+        inside: bool, the point is in front of the neighbour and projects into its image.
     """
 
     padded: torch.Tensor
@@ -74,6 +76,8 @@ class RoundTrip:
     uvw: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
     src_depth: torch.Tensor
     err2h: torch.Tensor
+    src_z: torch.Tensor
+    inside: torch.Tensor
 
 
 def pad_depth(depth: torch.Tensor) -> torch.Tensor:
@@ -115,6 +119,7 @@ def round_trip(
     col = _affine(geometry.to_src[0], x, y, z).div_(src_z).floor_().clamp_(-1, width)
     row = _affine(geometry.to_src[1], x, y, z).div_(src_z).floor_().clamp_(-1, height)
     padded = (row * (width + 2)).add_(col).add_(width + 3).long()
+    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height) & (src_z > MIN_Z)
     src_d = src_padded.index_select(0, padded)
     col.add_(0.5).mul_(src_d)
     row.add_(0.5).mul_(src_d)
@@ -125,7 +130,7 @@ def round_trip(
     consistent &= (back[2] - depth).abs_() < depth_tolerance
     consistent &= src_d > 0
     return RoundTrip(padded=padded, consistent=consistent, uvw=back, src_depth=src_d,
-                     err2h=err2h)
+                     err2h=err2h, src_z=src_z, inside=inside)
 
 
 def errors(trip: RoundTrip, depth: torch.Tensor, rows: torch.Tensor):

@@ -45,7 +45,19 @@ def test_fuse_errors(gt, tmp_path):
     assert_input_error(run("fuse", gt.project, "--mask-dir", tmp_path / "nothing"),
                        "--mask-dir")
     assert_input_error(run("fuse", gt.project, "--device", "tpu"), "--device")
+    assert_input_error(run("fuse", gt.project, "--min-texture", -1), "--min-texture")
+    assert_input_error(run("fuse", gt.project, "--out", tmp_path / "a.ply", "--min-texture",
+                           1e4), "--min-texture 10000 removed every pixel", "--min-texture 0")
+    assert_input_error(run("fuse", gt.project, "--max-color-diff", 0), "--max-color-diff")
     assert not (tmp_path / "a.ply").exists()
+
+
+def test_fuse_photometric_check_drops_points(gt, tmp_path):
+    project = shutil.copytree(gt.project, tmp_path / "project")
+    plain = run("fuse", project, "--out", tmp_path / "plain.ply", "--min-texture", 0)
+    checked = run("fuse", project, "--out", tmp_path / "checked.ply", "--max-color-diff", 5)
+    assert plain.exit_code == checked.exit_code == 0, plain.output + checked.output
+    assert 0 < len(read_ply(tmp_path / "checked.ply")) < len(read_ply(tmp_path / "plain.ply"))
 
 
 def test_fuse_size_mismatch_is_an_input_error(gt, tmp_path):
