@@ -50,6 +50,8 @@ class FusionConfig:
     min_texture: nor pixels whose grey level varies less than this (standard deviation over
     5 x 5 pixels, grey levels 0-255; 0: off); max_color_diff: a neighbour agrees only if its
     (3 x 3-smoothed) grey level of the point is within this of the reference's (None: off);
+    max_image_error: images whose sparse points reproject with a larger mean error (pixels) are
+    left out (None: ``max(1, 3 x`` the project's median image``)``; inf: keep every image);
     max_reproj: largest round-trip reprojection error in reference pixels of a consistent
     neighbour; max_depth_diff: largest relative depth difference of that round trip;
     min_views: consistent neighbours a pixel needs (lowered, with a warning, when fewer
@@ -63,6 +65,7 @@ class FusionConfig:
     min_conf: float = 0.1
     min_texture: float = 1.5
     max_color_diff: float | None = None
+    max_image_error: float | None = None
     max_reproj: float = 1.0
     max_depth_diff: float = 0.01
     min_views: int = 3

@@ -36,6 +36,12 @@ MaxColorDiffOpt = Annotated[
                                "reference: catches depth that bleeds over outlines. Default: "
                                "off.")
 ]
+MaxImageErrorOpt = Annotated[
+    float | None, typer.Option("--max-image-error", help="Leave out images whose sparse points "
+                               "reproject with a larger mean error (pixels): their poses "
+                               "disagree with the model. Default: 3x the median image, at "
+                               "least 1; inf keeps every image.")
+]
 NeighboursOpt = Annotated[
     int, typer.Option("--num-neighbours", help="Neighbour views checked per image (best "
                       "covisibility first).")
@@ -72,6 +78,7 @@ def fuse_command(
     min_conf: MinConfOpt = 0.1,
     min_texture: MinTextureOpt = 1.5,
     max_color_diff: MaxColorDiffOpt = None,
+    max_image_error: MaxImageErrorOpt = None,
     max_reproj: Annotated[float, typer.Option("--max-reproj", help="Largest round-trip "
                           "reprojection error in pixels.")] = 1.0,
     max_depth_diff: Annotated[float, typer.Option("--max-depth-diff", help="Largest relative "
@@ -96,7 +103,8 @@ def fuse_command(
     from aacvp_cli.config import FusionConfig
 
     config = FusionConfig(min_conf=min_conf, min_texture=min_texture,
-                          max_color_diff=max_color_diff, max_reproj=max_reproj,
+                          max_color_diff=max_color_diff, max_image_error=max_image_error,
+                          max_reproj=max_reproj,
                           max_depth_diff=max_depth_diff,
                           min_views=min_views, num_neighbours=num_neighbours, voxel=voxel,
                           mask_dir=None if mask_dir is None else str(mask_dir),

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -63,6 +64,7 @@ class FusionResult:
     input_pixels: int
     view_loads: int
     stats: FusionStats = field(repr=False, default_factory=FusionStats)
+    misregistered: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {
@@ -71,6 +73,7 @@ class FusionResult:
             "preview": None if self.preview is None else str(self.preview),
             "seconds": round(self.seconds, 3), "input_pixels": self.input_pixels,
             "view_loads": self.view_loads, "counts": self.stats.to_dict(),
+            "misregistered": self.misregistered,
         }
 
 
@@ -83,6 +86,8 @@ def _validate(config: FusionConfig) -> None:
         (config.num_neighbours >= config.min_views,
          f"--num-neighbours {config.num_neighbours} is below --min-views {config.min_views}: "
          "no pixel could pass; raise --num-neighbours or lower --min-views."),
+        (config.max_image_error is None or config.max_image_error > 0,
+         f"--max-image-error must be positive (got {config.max_image_error})."),
         (config.min_texture >= 0,
          f"--min-texture must be 0 (off) or positive (got {config.min_texture:g})."),
         (config.max_color_diff is None or config.max_color_diff > 0,
@@ -105,6 +110,36 @@ def _min_views(config: FusionConfig, neighbours: dict[int, list[int]]) -> int:
                 "neighbour%s: --min-views lowered from %d to %d.", available + 1, available,
                 "" if available == 1 else "s", config.min_views, available)
     return available
+
+
+def _drop_misregistered(scene, inputs: list, references: list, limit: float | None):
+    """``(inputs, references, names left out)`` without the images whose sparse points
+    reproject worse than ``limit`` pixels (None: the automatic limit; inf: keep all)."""
+    from aacvp_cli.scene.registration import error_limit, misregistered, reprojection_errors
+
+    if limit is not None and math.isinf(limit):
+        return inputs, references, []
+    errors = reprojection_errors(scene)
+    used = error_limit(errors) if limit is None else limit
+    bad = set(misregistered(errors, used))
+    if not bad:
+        return inputs, references, []
+    names = [scene.views[i].name for i in sorted(bad)]
+    kept_refs = [v for v in references if v.index not in bad]
+    if not kept_refs:
+        raise InputError(f"Every image to fuse reprojects its sparse points with a mean error "
+                         f"above {used:.2g} px ({', '.join(names[:5])}): their poses disagree "
+                         "with the model; refine them (COLMAP bundle adjustment) or pass "
+                         "--max-image-error inf to fuse them anyway.")
+    shown = ", ".join(names[:5]) + (", ..." if len(names) > 5 else "")
+    median = float(np.nanmedian(errors))
+    log.warning("%d images reproject their sparse points with a mean error above %.2g px "
+                "(the median image: %.2g px), so their poses (or cameras) disagree with the "
+                "others and their depth would land beside the surface: left out of fusion (%s). "
+                "Refine the poses (COLMAP bundle adjustment) or pass --max-image-error inf to "
+                "fuse them anyway.",
+                len(names), used, median, shown)
+    return [v for v in inputs if v.index not in bad], kept_refs, names
 
 
 def _check_inputs(layout: OutputLayout, inputs: list, references: list,
@@ -222,6 +257,8 @@ def run_fusion(
         scene = load_scene(project, images=images, out_dir=out_dir)
     views = read_views_json(layout.views_json) if layout.views_json.is_file() else None
     inputs, references, missing = plan_inputs(scene, layout, views, refs)
+    inputs, references, left_out = _drop_misregistered(scene, inputs, references,
+                                                       config.max_image_error)
     _check_inputs(layout, inputs, references, missing)
     _warn_stale(layout, inputs)
     neighbours = fusion_neighbours(scene, inputs, references, config.num_neighbours)
@@ -235,7 +272,8 @@ def run_fusion(
                                            layout, config, on_progress)
     result = FusionResult(target, count, bbox, [v.name for v in references], missing,
                           min_views, preview, time.perf_counter() - start,
-                          sum(v.width * v.height for v in references), cache.loads, stats)
+                          sum(v.width * v.height for v in references), cache.loads, stats,
+                          left_out)
     _record(layout, config, result)
     return result
 

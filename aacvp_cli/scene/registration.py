@@ -1,0 +1,65 @@
+"""How well each image's pose agrees with the sparse model: the reprojection error of its points.
+
+Every registered image observes sparse points (its keypoints with a 3D point). Projecting those
+points with the image's pose and camera lands near the keypoints when the pose agrees with the
+other images that triangulated them. An image that reprojects its own observations much worse
+than the project's typical image has a pose (or calibration) that disagrees with the rest: its
+depth map, lifted with that pose, lands beside the surface the other images see, and because
+its neighbours often share the error (a block of images registered together) fusion cannot
+reject it. templeRing's images 32-47 are such a block (1.0-1.6 px against 0.2-0.4 px).
+
+Convention: COLMAP pixels (a keypoint's ``xy`` is in the same frame as ``K @ X``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from aacvp_cli.scene.model import Scene
+
+#: An image is misregistered above this many times the project's median error ...
+FACTOR = 3.0
+#: ... and above this many pixels (errors below it are fine whatever the median).
+FLOOR_PX = 1.0
+
+
+def reprojection_errors(scene: Scene) -> np.ndarray:
+    """(V,) mean reprojection error in pixels of each view's observations (NaN: none).
+
+    Reads the keypoints from ``scene.model_dir`` (the model actually used: undistorted when
+    the project needed it).
+    """
+    from aacvp_cli.scene.colmap import read_reconstruction
+
+    rec = read_reconstruction(scene.model_dir)
+    errors = np.full(len(scene.views), np.nan)
+    for index, view in enumerate(scene.views):
+        image = rec.images[view.image_id]
+        observed = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
+        if not observed:
+            continue
+        ids = np.array([o[1] for o in observed], dtype=np.int64)
+        known = np.isin(ids, scene.point_ids)  # points the scene dropped are left out
+        xy = np.array([o[0] for o in observed], dtype=np.float64)[known]
+        rows = scene.point_index(ids[known])
+        if not len(rows):
+            continue
+        cam = scene.points[rows] @ view.cam_from_world[:3, :3].T + view.cam_from_world[:3, 3]
+        front = cam[:, 2] > 0
+        uvw = cam[front] @ view.K.T
+        if len(uvw):
+            errors[index] = float(np.linalg.norm(uvw[:, :2] / uvw[:, 2:] - xy[front],
+                                                 axis=1).mean())
+    return errors
+
+
+def error_limit(errors: np.ndarray, factor: float = FACTOR, floor: float = FLOOR_PX) -> float:
+    """The automatic limit: ``max(floor, factor * median error)`` (``floor`` without errors)."""
+    known = errors[np.isfinite(errors)]
+    return max(floor, factor * float(np.median(known))) if len(known) else floor
+
+
+def misregistered(errors: np.ndarray, limit: float) -> list[int]:
+    """Indices of the views whose error is above ``limit`` (NaN is never above)."""
+    with np.errstate(invalid="ignore"):
+        return [int(i) for i in np.flatnonzero(errors > limit)]
