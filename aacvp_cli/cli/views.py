@@ -46,10 +46,16 @@ def prepare_output(project: Path, images: Path | None, out: Path | None):
     return paths, ensure_writable_dir(out_dir)
 
 
-def _header(entry) -> str:
+def _header(entry, error: float, limit: float) -> str:
+    """One line per reference; ``error``: its sparse points' mean reprojection error (px)."""
     dmin, dmax = entry.depth_range
-    return (f"[bold]{entry.name}[/bold]  id {entry.image_id}  {entry.width}x{entry.height}  "
+    text = (f"[bold]{entry.name}[/bold]  id {entry.image_id}  {entry.width}x{entry.height}  "
             f"depth {dmin:.4g} - {dmax:.4g} ({entry.depth_range_source})")
+    if error == error:  # not NaN
+        text += f"  sparse error {error:.2f} px"
+        if error > limit:
+            text += f" [red](above {limit:.2g} px: misregistered, left out of fusion)[/red]"
+    return text
 
 
 def _score_text(score: float) -> str:
@@ -95,6 +101,7 @@ def register(app: typer.Typer) -> None:
         )
         from aacvp_cli.scene.colmap import load_scene
         from aacvp_cli.scene.plan import plan_references, views_file
+        from aacvp_cli.scene.registration import error_limit, reprojection_errors
 
         _, out_dir = prepare_output(project, images, out)
         scene = load_scene(project, images=images, out_dir=out_dir)
@@ -113,7 +120,11 @@ def register(app: typer.Typer) -> None:
         if json_out:
             typer.echo(views_to_json(ViewsFile(references=chosen)), nl=False)
             return
+        errors = reprojection_errors(scene)
+        limit = error_limit(errors)
+        by_name = {view.name: float(e) for view, e in zip(scene.views, errors, strict=True)}
         for entry in chosen:
-            stdout_console.print(_header(entry), highlight=False)
+            stdout_console.print(_header(entry, by_name.get(entry.name, float("nan")), limit),
+                                 highlight=False)
             stdout_console.print(_table(entry))
             stdout_console.print()

@@ -76,3 +76,17 @@ def test_fusion_leaves_misregistered_images_out(gt, tmp_path, caplog):
         run_fusion(project, run.out, config, refs=[name])
     with pytest.raises(InputError, match="--max-image-error must be positive"):
         run_fusion(project, run.out, dataclasses.replace(config, max_image_error=0.0))
+
+
+def test_views_prints_each_images_error_and_flags_the_moved_one(tmp_path):
+    from tests.cli.helpers import run
+
+    scene = generate_scene(4, num_views=6, size=(160, 120), supersample=1)
+    moved = dataclasses.replace(scene, observations=observations(scene, moved=2))
+    project = write_colmap_project(moved, tmp_path / "project")
+    result = run("views", project, "--out", tmp_path / "out")
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.stdout.split())
+    assert f"{scene.names[2]} id 3" in text
+    assert "sparse error 2.50 px (above 1 px: misregistered" in text
+    assert text.count("misregistered") == 1 and "sparse error 0.00 px" in text
