@@ -194,21 +194,21 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         if not torch.isfinite(loss):  # never let one bad batch poison the weights
             log.warning("non-finite loss at iteration %d: batch skipped", self.iteration)
-            return {"iteration": self.iteration, "loss": float("nan"), "levels": parts,
-                    "lr": self.scheduler.get_last_lr()[0],
-                    "seconds": time.perf_counter() - start}
+            return self._result(float("nan"), parts, start)
         loss.backward()
         norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), 10.0)
         if not torch.isfinite(norm):  # a rare non-finite gradient: skip the update
             log.warning("non-finite gradient at iteration %d: update skipped", self.iteration)
             self.optimizer.zero_grad(set_to_none=True)
-            return {"iteration": self.iteration, "loss": float("nan"), "levels": parts,
-                    "lr": self.scheduler.get_last_lr()[0],
-                    "seconds": time.perf_counter() - start}
+            return self._result(float("nan"), parts, start)
         self.optimizer.step()
         self.scheduler.step()
         self.iteration += 1
-        return {"iteration": self.iteration, "loss": loss.item(), "levels": parts,
+        return self._result(loss.item(), parts, start)
+
+    def _result(self, loss: float, parts, start: float) -> dict:
+        """What :meth:`step` returns (``loss`` NaN: the step was skipped)."""
+        return {"iteration": self.iteration, "loss": loss, "levels": parts,
                 "lr": self.scheduler.get_last_lr()[0], "seconds": time.perf_counter() - start}
 
 
