@@ -34,7 +34,10 @@ from aacvp_cli.geometry.consistency import errors, lift_pixels, pair_geometry, r
 CHUNK_PIXELS = 1 << 18
 #: With the photometric test, a seed is dropped when more neighbours than this should see it
 #: (it projects into their image and their depth has nothing clearly in front of it) but see
-#: another grey level (chosen on templeRing: 0-4 tried, see benchmarks/results_fusion_sweep.md).
+#: another grey level. Chosen on templeRing (with --min-texture 3 --max-color-diff 10, all 47
+#: images): at most 2 vetoes kept 247,850 points at silhouette agreement 0.889, at most 4
+#: 380,958 at 0.877, "no more vetoes than agreeing neighbours" 356,621 at 0.879 (a one-off
+#: comparison in the spirit of benchmarks/bench_temple_cloud.py, session 5).
 MAX_PHOTO_VETOES = 2
 #: Seeds per chunk whose per-neighbour errors are kept for the empty-result diagnosis.
 SAMPLES_PER_CHUNK = 64
