@@ -267,7 +267,7 @@ def run_fusion(
                             config.max_color_diff)
     cache = ViewCache(inputs, config.num_neighbours + 2, config.min_conf,
                       None if config.mask_dir is None else Path(config.mask_dir), device,
-                      config.min_texture)
+                      config.min_texture, photometric=config.max_color_diff is not None)
     stats, count, bbox, preview = _fuse_to(target, references, neighbours, cache, thresholds,
                                            layout, config, on_progress)
     result = FusionResult(target, count, bbox, [v.name for v in references], missing,

@@ -4,8 +4,8 @@ Besides the confidence and the mask, a pixel can lose its depth to the *texture 
 the grey image varies less than ``min_texture`` grey levels (standard deviation over a
 :data:`TEXTURE_WINDOW` square) the match is ambiguous and a network fills in a smooth guess that
 neighbouring views, which guess alike, confirm (a black studio background then becomes a shell
-of points around the object). Every view also carries its grey image, smoothed over 3 x 3 pixels,
-for the photometric part of the consistency test (:mod:`aacvp_cli.fusion.engine`).
+of points around the object). For the photometric part of the consistency test
+(:mod:`aacvp_cli.fusion.engine`) a view also carries its grey image, smoothed over 3 x 3 pixels.
 
 The depth stage writes ``depth/<name>.pfm`` and ``confidence/<name>.pfm`` in the *processed*
 grid recorded in ``views.json`` (``extra["processed"] = {"width", "height", "K", "scale"}``);
@@ -172,7 +172,7 @@ class LoadedView:
         padded: ``depth`` with a zero border, flattened (for the consistency lookups).
         packed: the colours in the same padded grid, one int64 a pixel (:func:`pack_colors`).
         grey: the grey levels (0-255) smoothed over 3 x 3 pixels, float32, in the same padded
-            grid (border 0).
+            grid (border 0); None unless loaded for the photometric test.
         counts: pixels with a depth, then also passing the confidence, then also the texture
             floor, then also the mask.
         max_conf: the highest confidence of a pixel with a depth (for error messages).
@@ -192,10 +192,6 @@ class LoadedView:
             self.padded = pad_depth(self.depth)
         if self.packed is None:
             self.packed = pack_colors(self.colors)
-        if self.grey is None:
-            grey = cv2.blur(grey_levels(self.colors.cpu().numpy()), (3, 3),
-                            borderType=cv2.BORDER_REFLECT)
-            self.grey = pad_depth(torch.from_numpy(grey).to(self.colors.device))
 
 
 #: Bits per channel of :func:`pack_colors`: sums of up to 8000 colours cannot overflow.
@@ -262,10 +258,12 @@ def read_mask(mask_dir: Path, view: ViewInput) -> np.ndarray | None:
 
 
 def load_view(view: ViewInput, min_conf: float, mask_dir: Path | None, device="cpu",
-              warned: set | None = None, min_texture: float = 0.0) -> LoadedView:
+              warned: set | None = None, min_texture: float = 0.0,
+              photometric: bool = False) -> LoadedView:
     """Read one view's depth, confidence, mask and image (resized to the depth grid).
 
-    Pixels whose :func:`texture` is below ``min_texture`` grey levels lose their depth.
+    Pixels whose :func:`texture` is below ``min_texture`` grey levels lose their depth;
+    ``photometric`` also keeps the smoothed grey image (``LoadedView.grey``).
     """
     warned = set() if warned is None else warned
     depth = _read_map(view.depth_path, view, "depth", warned)
@@ -279,8 +277,9 @@ def load_view(view: ViewInput, min_conf: float, mask_dir: Path | None, device="c
     rgb = read_image_rgb(view.image_path, expected_size=view.image_size)
     if rgb.shape[:2] != (view.height, view.width):
         rgb = cv2.resize(rgb, (view.width, view.height), interpolation=cv2.INTER_AREA)
+    grey = grey_levels(rgb) if min_texture > 0 or photometric else None
     if min_texture > 0:
-        keep &= texture(grey_levels(rgb)) >= min_texture
+        keep &= texture(grey) >= min_texture
     counts.append(int(keep.sum()))
     if mask_dir is not None:
         mask = read_mask(mask_dir, view)
@@ -291,12 +290,17 @@ def load_view(view: ViewInput, min_conf: float, mask_dir: Path | None, device="c
             log.warning("No mask for %s in %s; keeping all of its pixels.", view.name, mask_dir)
     counts.append(int(keep.sum()))
     max_conf = float(conf[has_depth].max()) if counts[0] else 0.0
+    smoothed = None
+    if photometric:
+        smoothed = pad_depth(torch.from_numpy(
+            cv2.blur(grey, (3, 3), borderType=cv2.BORDER_REFLECT)).to(device))
     return LoadedView(
         view=view,
         depth=torch.from_numpy(np.where(keep, depth, 0.0).astype(np.float32)).to(device),
         colors=torch.from_numpy(np.ascontiguousarray(rgb)).to(device),
         counts=(counts[0], counts[1], counts[2], counts[3]),
         max_conf=max_conf,
+        grey=smoothed,
     )
 
 
@@ -304,11 +308,12 @@ class ViewCache:
     """Least-recently-used cache of :class:`LoadedView` (memory: ``capacity`` views)."""
 
     def __init__(self, views: list[ViewInput], capacity: int, min_conf: float,
-                 mask_dir: Path | None, device="cpu", min_texture: float = 0.0) -> None:
+                 mask_dir: Path | None, device="cpu", min_texture: float = 0.0,
+                 photometric: bool = False) -> None:
         self.views = {v.index: v for v in views}
         self.capacity = max(1, capacity)
         self.min_conf, self.mask_dir, self.device = min_conf, mask_dir, device
-        self.min_texture = min_texture
+        self.min_texture, self.photometric = min_texture, photometric
         self.loads = 0
         self.warned: set = set()
         self._items: OrderedDict[int, LoadedView] = OrderedDict()
@@ -319,7 +324,7 @@ class ViewCache:
             self._items.move_to_end(index)
             return self._items[index]
         item = load_view(self.views[index], self.min_conf, self.mask_dir, self.device,
-                         self.warned, self.min_texture)
+                         self.warned, self.min_texture, self.photometric)
         self.loads += 1
         self._items[index] = item
         while len(self._items) > self.capacity:
