@@ -47,21 +47,17 @@ def silhouettes(scene) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
 
 def scores(xyz: np.ndarray, views, bbox: np.ndarray) -> dict:
     """The three shares of the module docstring for (N, 3) world points."""
+    from aacvp_cli.evaluation.sparse import sample_at_points
+
     inside_box = np.all((xyz >= bbox[:3]) & (xyz <= bbox[3:]), axis=1)
     points = xyz[inside_box].astype(np.float64)
     outside = np.zeros(len(points), np.int64)
     framed = np.zeros(len(points), np.int64)
     for K, cam_from_world, mask in views:
-        cam = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-        z = cam[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uvw = cam @ K.T
-            u, v = np.floor(uvw[:, 0] / z), np.floor(uvw[:, 1] / z)
-        height, width = mask.shape
-        ok = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-        framed += ok
-        hit = mask[v[ok].astype(np.int64), u[ok].astype(np.int64)]
-        outside[np.flatnonzero(ok)[~hit]] += 1
+        # 2 inside the silhouette, 1 outside it, 0 (from the sampler) outside the image.
+        _, seen = sample_at_points(np.where(mask, 2.0, 1.0), K, cam_from_world, points)
+        framed += seen > 0
+        outside += seen == 1
     agreement = 1.0 - outside / np.maximum(framed, 1)
     return {"points": len(xyz), "in_bbox": float(inside_box.mean()) if len(xyz) else 0.0,
             "agreement": float(agreement.mean()) if len(points) else 0.0,

@@ -19,7 +19,7 @@ from aacvp_cli.fusion.engine import MAX_PHOTO_VETOES
 from aacvp_cli.fusion.fuse import run_fusion
 from aacvp_cli.fusion.inputs import texture
 from aacvp_cli.io.ply import read_ply
-from tests.fusion.scenes import GtRun, surface_distance
+from tests.fusion.scenes import GtRun, gt_points, surface_distance
 
 CONFIG = FusionConfig(preview=False)
 
@@ -96,13 +96,9 @@ def test_max_color_diff_rejects_what_the_neighbours_see_differently(run):
 def _paint_where_seen(run: GtRun, ref: int, rows: slice, cols: slice, views: list[int]) -> None:
     """Paint white, in ``views``, the pixels where the ref's pixels ``rows x cols`` are seen."""
     scene = run.scene
-    depth = scene.depths[ref][rows, cols]
-    r, c = np.nonzero(depth > 0)
-    d = depth[r, c].astype(np.float64)
-    pix = np.stack([(c + cols.start + 0.5) * d, (r + rows.start + 0.5) * d, d], 1)
-    cam = pix @ np.linalg.inv(scene.K[ref]).T
-    pose = scene.cam_from_world[ref]
-    world = (cam - pose[:3, 3]) @ pose[:3, :3]
+    region = np.zeros_like(scene.depths)
+    region[ref][rows, cols] = scene.depths[ref][rows, cols]
+    world = gt_points(dataclasses.replace(scene, depths=region), ref)
     for view in views:
         other = scene.cam_from_world[view]
         uvw = (world @ other[:3, :3].T + other[:3, 3]) @ scene.K[view].T
