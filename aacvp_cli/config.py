@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -11,15 +11,32 @@ class NetworkConfig:
 
     groups: G of the group-wise correlation; heads: attention heads H; cost_mode: ``gwc`` or
     ``variance`` (the CVP-MVSNet baseline); attention_kernel: k of the k x k neighbourhood.
+    coarse_spacing: how the coarse planes were placed in training (``inverse``: uniform in
+    1/depth, ``depth``: uniform in depth), used again at inference; level_norms: the 3D U-Net
+    keeps one set of BatchNorm statistics for the coarse plane sweep and one for the residual
+    levels (their volumes differ: 48 planes over the range against 8 planes of one pixel).
+    Checkpoints written before these two fields existed read as :data:`LEGACY_NETWORK`.
     """
 
     groups: int = 4
     heads: int = 1
     attention_kernel: int = 3
     cost_mode: str = "gwc"
+    coarse_spacing: str = "inverse"
+    level_norms: bool = True
+
+    def __post_init__(self):
+        if self.coarse_spacing not in ("inverse", "depth"):
+            raise ValueError(f"coarse_spacing must be 'inverse' or 'depth', "
+                             f"not {self.coarse_spacing!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+#: What a checkpoint's missing fields mean: the paper's single set of BatchNorm statistics and
+#: coarse planes uniform in depth (every checkpoint written before session 6).
+LEGACY_NETWORK = {"coarse_spacing": "depth", "level_norms": False}
 
 
 @dataclass(frozen=True)
@@ -28,18 +45,25 @@ class DepthConfig:
 
     coarse_planes: M at the coarsest level; residual_planes: M at every finer level;
     pixel_interval: residual plane spacing in pixels along the epipolar line;
-    inverse_depth: coarse planes uniform in 1/depth; confidence_mode: ``finest`` (mass near
+    inverse_depth: coarse planes uniform in 1/depth (None: as the network was trained, see
+    ``NetworkConfig.coarse_spacing``); confidence_mode: ``finest`` (mass near
     the expected depth at the finest level) or ``product`` (times the upsampled coarser ones).
     """
 
     coarse_planes: int = 48
     residual_planes: int = 8
     pixel_interval: float = 1.0
-    inverse_depth: bool = False
+    inverse_depth: bool | None = None
     confidence_mode: str = "finest"
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def for_network(self, network: NetworkConfig) -> DepthConfig:
+        """This config with ``inverse_depth`` filled in from how ``network`` was trained."""
+        if self.inverse_depth is not None:
+            return self
+        return replace(self, inverse_depth=network.coarse_spacing == "inverse")
 
 
 @dataclass(frozen=True)

@@ -57,13 +57,24 @@ def train_command(
         "--gt-scale", help="16-bit PNG units per metre (default: depth_scale.json).")] = None,
     mvsnet: Annotated[Path | None, typer.Option(
         "--mvsnet", help="Also train on MVSNet/DTU/BlendedMVS scans (a scan or a folder).")] = None,
+    loss_units: Annotated[str, typer.Option(
+        "--loss-units", help="Depth error unit of the loss: planes (each level's own plane "
+        "spacing), relative (percent of depth) or range (the old linear coarse spacing).")
+    ] = "planes",
+    coarse_spacing: Annotated[str, typer.Option(
+        "--coarse-spacing", help="Coarse planes uniform in inverse depth or in depth "
+        "(recorded in the checkpoint, used again at inference).")] = "inverse",
+    level_norms: Annotated[bool, typer.Option(
+        "--level-norms/--shared-norms", help="Separate BatchNorm statistics for the coarse "
+        "sweep and the residual levels.")] = True,
+    keep_checkpoints: Annotated[bool, typer.Option(
+        "--keep-checkpoints", help="Keep every validated checkpoint (iter_NNNNNN.pt).")] = False,
     device: DeviceOpt = "auto",
     threads: ThreadsOpt = None,
 ) -> None:
     """Train on procedural scenes with exact depth; checkpoints go to OUT (last.pt, best.pt)."""
     import torch
 
-    from aacvp_cli.config import NetworkConfig
     from aacvp_cli.training.curve import plot_curve
     from aacvp_cli.training.train import TrainConfig, train
 
@@ -77,8 +88,9 @@ def train_command(
         out_dir=out, cache_dir=cache, iterations=iterations, batch_size=batch_size, lr=lr,
         levels=levels, num_views=views, size=_parse_size(size), precision=precision,
         checkpoint_minutes=checkpoint_minutes, val_every=val_every, val_scenes=val_scenes,
-        seed=seed, device=device, train_scenes=scenes, network=NetworkConfig(),
-        max_minutes=max_minutes, init_weights=init,
+        seed=seed, device=device, train_scenes=scenes, max_minutes=max_minutes,
+        init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
+        network=_network(coarse_spacing, level_norms),
     )
     if init is not None and not init.is_file():
         raise InputError(f"--init {init} is not a file.")
@@ -95,6 +107,15 @@ def train_command(
         best = train(cfg, resume=resume, on_step=on_step)
     curve = plot_curve(out / "train_log.csv", out / "loss_curve.png")
     console.print(f"best checkpoint: {best}\nloss curve: {curve}")
+
+
+def _network(coarse_spacing: str, level_norms: bool):
+    from aacvp_cli.config import NetworkConfig
+
+    try:
+        return NetworkConfig(coarse_spacing=coarse_spacing, level_norms=level_norms)
+    except ValueError as exc:
+        raise InputError(f"--coarse-spacing: {exc}.") from None
 
 
 def _add_real_data(cache: Path, size, project, gt_depth, gt_scale, mvsnet) -> None:

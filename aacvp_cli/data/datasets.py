@@ -117,6 +117,19 @@ def _resize_crop(image, depth, K, scale, x0, y0, size):
     return image, depth, K
 
 
+def _camera_artefacts(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Per view, at random: a slight defocus / motion blur and JPEG compression (uint8 RGB)."""
+    if rng.random() < 0.25:
+        image = cv2.GaussianBlur(image, (0, 0), float(rng.uniform(0.3, 1.0)))
+    if rng.random() < 0.3:
+        quality = int(rng.integers(50, 96))
+        ok, encoded = cv2.imencode(".jpg", np.ascontiguousarray(image),
+                                   [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if ok:
+            image = cv2.imdecode(encoded, cv2.IMREAD_UNCHANGED)
+    return image
+
+
 def _colour_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     img = image.astype(np.float32) / 255.0
     img = img * rng.uniform(0.7, 1.3) * rng.uniform(0.9, 1.1, size=3) + rng.uniform(-0.05, 0.05)
@@ -161,7 +174,10 @@ def make_sample(
             y0,
             cfg.size,
         )
-        images.append(_colour_jitter(img, rng) if cfg.colour_jitter else img / 255.0)
+        if cfg.colour_jitter:  # each view its own exposure, white balance, blur and JPEG
+            images.append(_colour_jitter(_camera_artefacts(img, rng), rng))
+        else:
+            images.append(img / 255.0)
         Ks.append(k)
         depth = dep if i == 0 else depth
     return {

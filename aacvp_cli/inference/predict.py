@@ -100,14 +100,15 @@ def level_inputs(ref: ViewInput, sources: list[ViewInput], level: int) -> LevelI
 
 
 def run_level(model, inputs: LevelInputs, hypotheses: torch.Tensor,
-              tiles: list[Tile]) -> tuple[torch.Tensor, torch.Tensor]:
+              tiles: list[Tile], residual: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """``(depth, confidence)`` (1, H, W) of a level, from ``tiles`` stitched by their cores.
 
+    ``residual``: a finer level (residual planes), not the coarse plane sweep.
     Convention: every tile passes its top-left pixel as ``offset``, so its pixel centres are
     those of the whole level.
     """
     if len(tiles) == 1:
-        out = model.estimate_level(inputs, hypotheses)
+        out = model.estimate_level(inputs, hypotheses, residual)
         return out.depth, out.confidence
     depth = hypotheses.new_zeros(hypotheses.shape[0], *hypotheses.shape[2:])
     confidence = torch.zeros_like(depth)
@@ -118,7 +119,7 @@ def run_level(model, inputs: LevelInputs, hypotheses: torch.Tensor,
             src_from_ref=inputs.src_from_ref, offset=tile.offset,
         )
         hyp = hypotheses[..., tile.y0 : tile.y1, tile.x0 : tile.x1].contiguous()
-        out = model.estimate_level(sub, hyp)
+        out = model.estimate_level(sub, hyp, residual)
         rows, cols = tile.core_in_tile
         depth[:, tile.cy0 : tile.cy1, tile.cx0 : tile.cx1] = out.depth[:, rows, cols]
         confidence[:, tile.cy0 : tile.cy1, tile.cx0 : tile.cx1] = out.confidence[:, rows, cols]
@@ -154,7 +155,7 @@ def predict_depth(
     ``tile`` tiles every level larger than it. Depths outside the range by more than
     ``RANGE_SLACK`` and non-finite ones become 0, with confidence 0.
     """
-    cfg = cfg or DepthConfig()
+    cfg = (cfg or DepthConfig()).for_network(model.config)
     device = ref.features[0].device
     dmin = torch.tensor([float(depth_range[0])], device=device)
     dmax = torch.tensor([float(depth_range[1])], device=device)
@@ -166,7 +167,7 @@ def predict_depth(
         hh, ww = hyp.shape[-2:]
         core = choose_tile(hh, ww, hyp.shape[1], budget_bytes, tile)
         tiles = plan_tiles(hh, ww, core)
-        depth, confidence = run_level(model, inputs, hyp, tiles)
+        depth, confidence = run_level(model, inputs, hyp, tiles, residual=previous is not None)
         outputs.append(LevelOutput(depth, None, None, confidence))
         previous = depth
         if device.type == "cuda":

@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 from aacvp_cli import __version__
-from aacvp_cli.config import NetworkConfig
+from aacvp_cli.config import LEGACY_NETWORK, NetworkConfig
 from aacvp_cli.errors import InputError
 from aacvp_cli.io.atomic import atomic_write_bytes
 from aacvp_cli.network.model import AACVPMVSNet
@@ -71,10 +71,10 @@ def model_from_payload(payload, path: Path, config: NetworkConfig | None = None)
     ``path`` only names the file in errors; ``config`` is only used for foreign state dicts.
     """
     if isinstance(payload, dict) and payload.get("format") == FORMAT:
-        config = NetworkConfig(**payload["config"])
+        config = NetworkConfig(**{**LEGACY_NETWORK, **payload["config"]})
         state = payload["state_dict"]
-    else:
-        config = config or NetworkConfig()
+    else:  # foreign files have the paper's layout unless told otherwise
+        config = config or NetworkConfig(**LEGACY_NETWORK)
         state = map_foreign_state_dict(payload, AACVPMVSNet(config).state_dict(), path)
     model = AACVPMVSNet(config)
     try:

@@ -18,7 +18,7 @@ import torch
 
 from aacvp_cli.network.fast_layers import swap_fast_layers
 from aacvp_cli.network.model import AACVPMVSNet
-from aacvp_cli.network.regularization import fold_batchnorm
+from aacvp_cli.network.regularization import fold_batchnorm, untie
 
 PRECISIONS = ("auto", "bf16", "fp32")
 
@@ -76,14 +76,20 @@ def prepare_for_inference(
     """
     device = torch.device(device)
     model = model if inplace else copy.deepcopy(model)
-    fold_batchnorm(model.eval().regularizer)
+    model.eval()
+    regularizers = [model.regularizer]
+    if getattr(model, "residual_regularizer", None) is not None:
+        regularizers.append(untie(model.residual_regularizer))  # folding rewrites weights
+    for regularizer in regularizers:
+        fold_batchnorm(regularizer)
     model.requires_grad_(False)  # after the fold, which makes new parameters
     model.to(device)
     model.amp_dtype = resolve_precision(precision, device)
     model.channels_last = device.type == "cpu" if channels_last is None else channels_last
     if model.channels_last:
         model.features.convs.to(memory_format=torch.channels_last)  # not the attention
-        model.regularizer.to(memory_format=torch.channels_last_3d)
+        for regularizer in regularizers:
+            regularizer.to(memory_format=torch.channels_last_3d)
     swap_fast_layers(model, onednn_3d=device.type == "cpu")
     model.inference_ready = True
     return model

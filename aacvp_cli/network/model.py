@@ -27,7 +27,7 @@ from aacvp_cli.network.pyramid import (
     normalize_images,
     pad_to_multiple,
 )
-from aacvp_cli.network.regularization import CostRegularizer
+from aacvp_cli.network.regularization import CostRegularizer, tied_copy
 
 # Without autograd, images larger than this many pixels are run through the feature extractor
 # in overlapping row chunks (same result, bounded memory: about 270 MB of activations).
@@ -87,6 +87,8 @@ class AACVPMVSNet(nn.Module):
         channels = self.config.groups if self.config.cost_mode == "gwc" else 16
         self.features = FeatureExtractor(self.config.heads, self.config.attention_kernel)
         self.regularizer = CostRegularizer(channels)
+        if self.config.level_norms:  # the same convolutions, BatchNorm of its own
+            self.residual_regularizer = tied_copy(self.regularizer)
         self.amp_dtype: torch.dtype | None = None  # e.g. torch.bfloat16 for fast CPU inference
         # Inference-only knobs (see network/fast_inference.py); not weights, not in the state dict.
         self.channels_last = False  # NHWC features, NDHWC cost volumes
@@ -119,10 +121,12 @@ class AACVPMVSNet(nn.Module):
                        else feats)
         return out
 
-    def estimate_level(self, inputs: LevelInputs, hypotheses: torch.Tensor) -> LevelOutput:
+    def estimate_level(self, inputs: LevelInputs, hypotheses: torch.Tensor,
+                       residual: bool = False) -> LevelOutput:
         """Cost volume -> 3D U-Net -> softmax -> expected depth, for one level (or tile).
 
-        Shapes: hypotheses (B, D, H, W) matching ``inputs.ref``'s H, W.
+        Shapes: hypotheses (B, D, H, W) matching ``inputs.ref``'s H, W. ``residual``: the
+        hypotheses are residual planes (a finer level), not the coarse plane sweep.
         """
         volume = build_cost_volume(
             inputs.ref, inputs.srcs, inputs.K_ref, inputs.K_srcs, inputs.src_from_ref,
@@ -130,8 +134,11 @@ class AACVPMVSNet(nn.Module):
         )
         if getattr(self, "channels_last", False):
             volume = volume.contiguous(memory_format=torch.channels_last_3d)
+        regularizer = self.regularizer
+        if residual and self.config.level_norms:
+            regularizer = self.residual_regularizer
         with self._autocast(volume.device):
-            logits = self.regularizer(volume)
+            logits = regularizer(volume)
         prob = torch.softmax(logits.float(), dim=1)
         depth = (prob * hypotheses).sum(1)
         return LevelOutput(depth, prob, hypotheses, expectation_confidence(prob))
@@ -153,7 +160,7 @@ class AACVPMVSNet(nn.Module):
         ``depths``: levels + 1 tensors (B, H_l, W_l), finest first, H_l = ceil(H / 2**l);
         ``confidence`` (B, H, W) in [0, 1]; ``probs`` / ``hypotheses``: per level, finest first.
         """
-        cfg = depth_config or DepthConfig()
+        cfg = (depth_config or DepthConfig()).for_network(self.config)
         b, v, _, h, w = images.shape
         padded, _ = pad_to_multiple(images.flatten(0, 1), 2**levels)
         feats = [f.unflatten(0, (b, v)) for f in self.pyramid_features(padded, levels)]
@@ -175,7 +182,7 @@ class AACVPMVSNet(nn.Module):
                 step = epipolar_depth_step(up, inputs.K_ref, inputs.K_srcs, poses,
                                            cfg.pixel_interval)
                 hyp = residual_planes(up, step, cfg.residual_planes, 1e-3 * depth_min)
-            outputs.append(self.estimate_level(inputs, hyp))
+            outputs.append(self.estimate_level(inputs, hyp, residual=bool(outputs)))
         outputs.reverse()  # finest first
         crop = [(-(-h // 2**lvl), -(-w // 2**lvl)) for lvl in range(levels + 1)]  # ceil
         confidence = combine_confidence(outputs, cfg.confidence_mode)

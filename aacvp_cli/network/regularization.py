@@ -6,6 +6,8 @@ decoder by transposed convolutions with additive skips, then 1-channel logits.
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -74,6 +76,35 @@ class CostRegularizer(nn.Module):
         x = skip1 + self.conv5(x)
         x = skip0 + self.conv6(x)
         return conv3d(self.prob, x)[:, 0, :d, :h, :w]
+
+
+def _conv_blocks(regularizer: CostRegularizer) -> list[_GuardedConvBnReLU]:
+    return [m for m in regularizer.children() if isinstance(m, _GuardedConvBnReLU)]
+
+
+def tied_copy(regularizer: CostRegularizer) -> CostRegularizer:
+    """A regulariser that shares every convolution of ``regularizer`` (the same modules, so the
+    same weights and gradients) but has BatchNorm layers of its own (statistics and affine).
+
+    The residual levels run through it, so their BatchNorm statistics are not mixed with those
+    of the coarse plane sweep; ``untie`` makes the convolutions independent copies again.
+    """
+    other = copy.deepcopy(regularizer)
+    for mine, theirs in zip(_conv_blocks(other), _conv_blocks(regularizer), strict=True):
+        mine[0] = theirs[0]
+    other.prob = regularizer.prob
+    return other
+
+
+def untie(regularizer: CostRegularizer) -> CostRegularizer:
+    """Give ``regularizer`` private copies of its (possibly shared) convolutions, in place.
+
+    Needed before ``fold_batchnorm``, which rewrites the convolution weights.
+    """
+    for block in _conv_blocks(regularizer):
+        block[0] = copy.deepcopy(block[0])
+    regularizer.prob = copy.deepcopy(regularizer.prob)
+    return regularizer
 
 
 def fold_batchnorm(module: nn.Module) -> nn.Module:

@@ -1,8 +1,16 @@
 """Loss and validation metrics.
 
 The loss is the paper's Eq. 10 with smooth-L1 instead of L1, summed over levels, on valid
-pixels; depth errors are divided by the coarse plane spacing ``(dmax - dmin) / M`` so that
-scenes of any metric scale weigh the same.
+pixels. Depth errors are measured in a unit chosen per level (``LOSS_UNITS``), so that scenes of
+any metric scale and depth range weigh the same:
+
+- ``planes`` (default): each level in the spacing of its own hypotheses at the pixel: the
+  coarse level in coarse planes (uniform in depth or in inverse depth, as the planes were
+  placed), every finer level in its residual plane step (about one pixel of epipolar motion).
+  An error of one unit is then one plane: what the level can resolve, near or far.
+- ``relative``: ``|d - d_gt| / d_gt`` in percent, at every level (the unit of AbsRel).
+- ``range``: the linear coarse plane spacing ``(dmax - dmin) / M`` at every level (sessions
+  1-5; it leaves the near pixels of wide ranges in smooth-L1's flat quadratic zone).
 """
 
 from __future__ import annotations
@@ -10,8 +18,15 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+LOSS_UNITS = ("planes", "relative", "range")
+#: Relative depth difference within a 2x2 block that still counts as one surface at the coarser
+#: level. 1 % dropped 45 % of coarse pixels of synthetic scenes (every slanted surface); real
+#: depth edges are larger than 5 % (94 % of coarse pixels survive it).
+GT_BLOCK_TOLERANCE = 0.05
 
-def depth_pyramid(depth: torch.Tensor, levels: int, tolerance: float = 0.01) -> list[torch.Tensor]:
+
+def depth_pyramid(depth: torch.Tensor, levels: int,
+                  tolerance: float = GT_BLOCK_TOLERANCE) -> list[torch.Tensor]:
     """Ground truth per level, finest first: 2x2 means of valid, consistent blocks (else 0).
 
     Shapes: depth (B, H, W) with H, W multiples of ``2**levels``. A block is kept when all four
@@ -30,23 +45,61 @@ def depth_pyramid(depth: torch.Tensor, levels: int, tolerance: float = 0.01) -> 
     return out
 
 
+def plane_units(target: torch.Tensor, hypotheses: torch.Tensor | None, coarse: bool,
+                inverse: bool, depth_min: torch.Tensor, depth_max: torch.Tensor,
+                coarse_planes: int = 48) -> torch.Tensor:
+    """Per-pixel depth spacing of a level's hypotheses at the true depth (B, H, W), detached.
+
+    Shapes: target (B, H, W); hypotheses (B, D, H', W') with H' >= H, W' >= W (padded levels
+    are cropped; not needed for the coarse level); depth_min/max (B,). ``coarse_planes``
+    inverse-depth planes are ``Delta(1/d)`` apart, which at depth ``d`` is ``d^2 Delta(1/d)``.
+    """
+    h, w = target.shape[-2:]
+    if coarse:
+        num = coarse_planes
+        lo, hi = depth_min[:, None, None].float(), depth_max[:, None, None].float()
+        if inverse:
+            spacing = target.square() * (1.0 / lo - 1.0 / hi) / (num - 1)
+        else:
+            spacing = ((hi - lo) / (num - 1)).expand_as(target)
+    else:
+        hyp = hypotheses[:, :, :h, :w]
+        spacing = (hyp[:, -1] - hyp[:, 0]) / (hyp.shape[1] - 1)
+    return spacing.detach().clamp(min=1e-4 * target.detach().clamp(min=1e-9))
+
+
 def multilevel_loss(
     depths: list[torch.Tensor], gt: list[torch.Tensor], depth_min: torch.Tensor,
-    depth_max: torch.Tensor, coarse_planes: int = 48,
+    depth_max: torch.Tensor, coarse_planes: int = 48, units: str = "planes",
+    hypotheses: list[torch.Tensor] | None = None, inverse: bool = True,
 ) -> tuple[torch.Tensor, list[float]]:
-    """Sum over levels of mean smooth-L1 in units of the coarse plane spacing.
+    """Sum over levels of mean smooth-L1 of the depth error in ``units`` (see the module).
 
-    Shapes: depths, gt: per level (B, H_l, W_l), finest first; depth_min/max (B,).
-    Returns the loss and the per-level values (finest first).
+    Shapes: depths, gt: per level (B, H_l, W_l), finest first; depth_min/max (B,);
+    hypotheses: per level (B, D_l, H_l, W_l), finest first (needed for ``planes``); inverse:
+    whether the coarse planes were uniform in inverse depth. Returns the loss and the
+    per-level values (finest first).
     """
+    if units not in LOSS_UNITS:
+        raise ValueError(f"loss units must be one of {LOSS_UNITS}, not {units!r}")
+    if units == "planes" and hypotheses is None:
+        raise ValueError("loss units 'planes' need the hypotheses of every level")
     spacing = ((depth_max - depth_min) / coarse_planes).clamp(min=1e-9)[:, None, None]
     total, parts = depths[0].new_zeros(()), []
-    for pred, target in zip(depths, gt, strict=True):
+    coarsest = len(depths) - 1
+    for level, (pred, target) in enumerate(zip(depths, gt, strict=True)):
         valid = target > 0
         if not valid.any():
             parts.append(0.0)
             continue
-        err = F.smooth_l1_loss(pred / spacing, target / spacing, reduction="none")[valid].mean()
+        if units == "planes":
+            unit = plane_units(target, hypotheses[level], level == coarsest, inverse,
+                               depth_min, depth_max, coarse_planes)
+        elif units == "relative":
+            unit = 0.01 * target.clamp(min=1e-9)
+        else:
+            unit = spacing.expand_as(target)
+        err = F.smooth_l1_loss(pred[valid] / unit[valid], target[valid] / unit[valid])
         total = total + err
         parts.append(float(err.detach()))
     return total, parts

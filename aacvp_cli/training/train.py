@@ -33,7 +33,13 @@ from aacvp_cli.data.datasets import (
 from aacvp_cli.errors import AacvpError, InputError
 from aacvp_cli.network.checkpoint import model_from_payload, read_checkpoint, save_checkpoint
 from aacvp_cli.network.model import AACVPMVSNet
-from aacvp_cli.training.losses import depth_metrics, depth_pyramid, multilevel_loss
+from aacvp_cli.training.losses import (
+    GT_BLOCK_TOLERANCE,
+    LOSS_UNITS,
+    depth_metrics,
+    depth_pyramid,
+    multilevel_loss,
+)
 
 log = logging.getLogger(__name__)
 VALIDATION_SEED = 1_000_000
@@ -67,9 +73,17 @@ class TrainConfig:
     train_scenes: int = 2000
     max_minutes: float | None = None  # stop (and save) after this wall time
     init_weights: Path | None = None  # start a new run from these weights (fresh optimizer)
+    keep_checkpoints: bool = False  # also keep every validated checkpoint as iter_NNNNNN.pt
     seed: int = 0
     device: str = "cpu"
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    loss_units: str = "planes"  # see training.losses
+    gt_tolerance: float = GT_BLOCK_TOLERANCE  # coarse ground truth: 2x2 blocks within this
+
+    def __post_init__(self):
+        if self.loss_units not in LOSS_UNITS:
+            raise InputError(f"loss units must be one of {', '.join(LOSS_UNITS)}, "
+                             f"not {self.loss_units!r}.")
 
     def to_json(self) -> str:
         data = asdict(self)
@@ -89,11 +103,17 @@ def collate(samples: list[dict[str, torch.Tensor]], device: torch.device) -> dic
     return {k: torch.stack([s[k] for s in samples]).to(device) for k in samples[0]}
 
 
-def run_batch(model: AACVPMVSNet, batch: dict, levels: int, depth_cfg: DepthConfig):
-    """Forward one batch; returns the model output and the ground-truth pyramid."""
+def run_batch(model: AACVPMVSNet, batch: dict, cfg: TrainConfig):
+    """Forward one batch; returns the model output, the ground-truth pyramid, the loss and
+    the per-level losses (finest first)."""
+    depth_cfg = DepthConfig().for_network(model.config)
     out = model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_min"],
-                batch["depth_max"], levels=levels, depth_config=depth_cfg)
-    return out, depth_pyramid(batch["depth"], levels)
+                batch["depth_max"], levels=cfg.levels, depth_config=depth_cfg)
+    gt = depth_pyramid(batch["depth"], cfg.levels, cfg.gt_tolerance)
+    loss, parts = multilevel_loss(
+        out["depths"], gt, batch["depth_min"], batch["depth_max"], depth_cfg.coarse_planes,
+        cfg.loss_units, out["hypotheses"], bool(depth_cfg.inverse_depth))
+    return out, gt, loss, parts
 
 
 @torch.no_grad()
@@ -104,8 +124,7 @@ def validate(model: AACVPMVSNet, paths: list[Path], cfg: TrainConfig, device) ->
     sums: dict[str, float] = {}
     for i in range(len(data)):
         batch = collate([data[i]], device)
-        out, gt = run_batch(model, batch, cfg.levels, DepthConfig())
-        loss, _ = multilevel_loss(out["depths"], gt, batch["depth_min"], batch["depth_max"])
+        out, gt, loss, _ = run_batch(model, batch, cfg)
         metrics = depth_metrics(out["depths"][0], gt[0], batch["depth_min"], batch["depth_max"])
         metrics["loss"] = float(loss)
         for k, v in metrics.items():
@@ -137,13 +156,26 @@ class Trainer:
             self._init_from(Path(cfg.init_weights))
 
     def _init_from(self, path: Path) -> None:
-        """Warm start: the model weights of ``path``; optimizer, schedule and counter fresh."""
+        """Warm start: the model weights of ``path``; optimizer, schedule and counter fresh.
+
+        The weights may come from a network that differs only in ``coarse_spacing`` or
+        ``level_norms`` (a file of the paper's layout): the residual levels' BatchNorm then
+        starts as a copy of the shared one.
+        """
         payload = read_checkpoint(path)
         model = model_from_payload(payload, path, self.cfg.network)
-        if model.config != self.cfg.network:
+        same_layers = {k: v for k, v in model.config.to_dict().items()
+                       if k not in ("coarse_spacing", "level_norms")}
+        wanted = {k: v for k, v in self.cfg.network.to_dict().items()
+                  if k not in ("coarse_spacing", "level_norms")}
+        if same_layers != wanted:
             raise InputError(f"--init {path} was trained with network {model.config.to_dict()}, "
                              "not the one this run trains; it cannot start this run.")
-        self.model.load_state_dict(model.state_dict())
+        state = model.state_dict()
+        if self.cfg.network.level_norms and not model.config.level_norms:
+            state.update({"residual_" + k: v for k, v in state.items()
+                          if k.startswith("regularizer.")})
+        self.model.load_state_dict(state)
         self.init_iterations = int(payload.get("iteration") or 0) + int(
             payload.get("init_iterations") or 0)
         log.info("initialised from %s (%d iterations before this run)", path,
@@ -189,8 +221,7 @@ class Trainer:
             except ValueError as exc:  # a damaged cache file: skip it, keep training
                 log.warning("%s", exc)
         batch = collate(samples, self.device)
-        out, gt = run_batch(self.model, batch, self.cfg.levels, DepthConfig())
-        loss, parts = multilevel_loss(out["depths"], gt, batch["depth_min"], batch["depth_max"])
+        _, _, loss, parts = run_batch(self.model, batch, self.cfg)
         self.optimizer.zero_grad(set_to_none=True)
         if not torch.isfinite(loss):  # never let one bad batch poison the weights
             log.warning("non-finite loss at iteration %d: batch skipped", self.iteration)
@@ -314,6 +345,8 @@ def _loop(trainer: Trainer, cfg: TrainConfig, val_paths: list[Path],
                        "loss": metrics["loss"], "lr": info["lr"], "seconds": "",
                        "abs_rel": metrics["abs_rel"], "within_1pct": metrics["within_1pct"],
                        "scenes": len(trainer.train_paths)})
+            if cfg.keep_checkpoints:
+                trainer.save(f"iter_{trainer.iteration:06d}.pt", metrics)
             if metrics[BEST_KEY] < trainer.best:
                 trainer.best = metrics[BEST_KEY]
                 trainer.save("best.pt", metrics)

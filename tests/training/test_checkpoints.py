@@ -105,3 +105,26 @@ def test_sigterm_saves_the_last_checkpoint(tmp_path):
     assert child.wait(timeout=60) == 130
     saved = torch.load(cfg.out_dir / "last.pt", weights_only=False)
     assert saved["iteration"] >= 3  # more than the 1 of the first run: saved on the way out
+
+
+def test_init_from_a_legacy_checkpoint_copies_the_shared_norms(tmp_path):
+    """The paper-layout file (shared BatchNorm, linear planes) starts a level-norm run: every
+    tensor carried over, the residual levels' BatchNorm a copy of the shared one."""
+    import torch
+
+    from aacvp_cli.network.checkpoint import DEFAULT_WEIGHTS, load_model
+    from aacvp_cli.training.train import Trainer
+
+    legacy = load_model(DEFAULT_WEIGHTS)
+    assert legacy.config.coarse_spacing == "depth" and not legacy.config.level_norms
+    trainer = Trainer(TrainConfig(out_dir=tmp_path, cache_dir=tmp_path,
+                                  init_weights=DEFAULT_WEIGHTS))
+    assert trainer.model.config.level_norms and trainer.model.config.coarse_spacing == "inverse"
+    state = trainer.model.state_dict()
+    for key, value in legacy.state_dict().items():
+        assert torch.equal(state[key], value), key
+        if key.startswith("regularizer."):
+            assert torch.equal(state["residual_" + key], value), key
+    # the convolutions stay shared: one update moves both regularisers
+    conv = trainer.model.regularizer.conv0[0].weight
+    assert conv is trainer.model.residual_regularizer.conv0[0].weight

@@ -51,14 +51,48 @@ def test_depth_pyramid_averages_consistent_blocks_and_drops_edges():
     assert coarse[0, 1, 1] == 2.0
 
 
-def test_loss_is_scale_free_and_metrics_are_exact():
+def test_depth_pyramid_keeps_slanted_surfaces():
+    """A plane slanted by 2 % per pixel keeps its coarse ground truth (the 1 % rule of sessions
+    1-5 dropped it), a 10 % step does not."""
+    cols = torch.arange(4.0)
+    slanted = (1.0 + 0.02 * cols).expand(1, 4, 4).clone()
+    _, coarse = depth_pyramid(slanted, 1)
+    assert (coarse > 0).all()
+    assert torch.allclose(coarse[0, 0], torch.tensor([1.01, 1.05]))
+    step = torch.ones(1, 4, 4)
+    step[:, :, 1::2] = 1.1
+    _, coarse = depth_pyramid(step, 1)
+    assert (coarse == 0).all()
+
+
+def test_plane_units_follow_the_inverse_planes():
+    """Coarse inverse planes: one unit is ``d^2 * Delta(1/d)``; residual levels: their step."""
+    from aacvp_cli.training.losses import plane_units
+
+    gt = torch.tensor([[[1.0, 2.0]]])
+    lo, hi = torch.tensor([1.0]), torch.tensor([4.0])
+    unit = plane_units(gt, None, True, True, lo, hi, coarse_planes=4)
+    assert torch.allclose(unit, gt.square() * (1.0 - 0.25) / 3)
+    unit = plane_units(gt, None, True, False, lo, hi, coarse_planes=4)
+    assert torch.allclose(unit, torch.full_like(gt, 1.0))
+    hyp = gt[:, None] + torch.tensor([-1.5, -0.5, 0.5, 1.5])[None, :, None, None] * 0.1
+    assert torch.allclose(plane_units(gt, hyp, False, True, lo, hi), torch.full_like(gt, 0.1))
+
+
+@pytest.mark.parametrize("units", ["planes", "relative", "range"])
+def test_loss_is_scale_free_and_metrics_are_exact(units):
     torch.manual_seed(0)
     gt = torch.rand(2, 8, 8) + 1
     pred = gt * 1.02
     lo, hi = torch.tensor([0.5, 0.5]), torch.tensor([3.0, 3.0])
-    a, _ = multilevel_loss([pred], [gt], lo, hi)
-    b, _ = multilevel_loss([pred * 10], [gt * 10], lo * 10, hi * 10)
+    hyp = gt[:, None] + 0.01 * torch.arange(8.0)[None, :, None, None]  # (B, 8, H, W)
+    coarse = [gt[:, ::2, ::2] * 1.02]
+    a, _ = multilevel_loss([pred] + coarse, [gt, gt[:, ::2, ::2]], lo, hi, units=units,
+                           hypotheses=[hyp, None])
+    b, _ = multilevel_loss([pred * 10] + [coarse[0] * 10], [gt * 10, gt[:, ::2, ::2] * 10],
+                           lo * 10, hi * 10, units=units, hypotheses=[hyp * 10, None])
     assert torch.allclose(a, b)
+    assert a > 0
     metrics = depth_metrics(pred, gt, lo, hi)
     assert metrics["abs_rel"] == pytest.approx(0.02, rel=1e-4)
     assert metrics["within_1pct"] == 0.0
