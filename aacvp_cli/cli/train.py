@@ -49,10 +49,15 @@ def train_command(
         "--init", help="Start from these weights (the shipped ones, say); new optimizer.")] = None,
     max_minutes: Annotated[float | None, typer.Option(
         "--max-minutes", min=0.1, help="Stop after this wall time (checkpoint saved).")] = None,
-    project: Annotated[Path | None, typer.Option(
-        "--project", help="Also train on this COLMAP project (needs --gt-depth).")] = None,
+    project: Annotated[list[Path] | None, typer.Option(
+        "--project", help="Also train on this COLMAP project (repeatable): supervised by its "
+        "sparse points, or by dense depth with --gt-depth.")] = None,
+    real_share: Annotated[float, typer.Option(
+        "--real-share", min=0.0, max=1.0,
+        help="Share of batches drawn from the sparse --project projects.")] = 0.25,
     gt_depth: Annotated[Path | None, typer.Option(
-        "--gt-depth", help="Ground-truth depth folder of --project (PFM or 16-bit PNG).")] = None,
+        "--gt-depth", help="Ground-truth depth folder of a single --project (PFM or 16-bit "
+        "PNG); it is then sampled like a synthetic scene.")] = None,
     gt_scale: Annotated[float | None, typer.Option(
         "--gt-scale", help="16-bit PNG units per metre (default: depth_scale.json).")] = None,
     mvsnet: Annotated[Path | None, typer.Option(
@@ -90,6 +95,7 @@ def train_command(
         checkpoint_minutes=checkpoint_minutes, val_every=val_every, val_scenes=val_scenes,
         seed=seed, device=device, train_scenes=scenes, max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
+        real_share=real_share if project and gt_depth is None else 0.0,
         network=_network(coarse_spacing, level_norms),
     )
     if init is not None and not init.is_file():
@@ -118,15 +124,24 @@ def _network(coarse_spacing: str, level_norms: bool):
         raise InputError(f"--coarse-spacing: {exc}.") from None
 
 
-def _add_real_data(cache: Path, size, project, gt_depth, gt_scale, mvsnet) -> None:
+def _add_real_data(cache: Path, size, projects, gt_depth, gt_scale, mvsnet) -> None:
     """Convert --project / --mvsnet data into the training cache (once)."""
     from aacvp_cli.data.project_arrays import colmap_project_to_cache, mvsnet_scan_to_cache
+    from aacvp_cli.data.sparse_projects import sparse_project_to_cache
+    from aacvp_cli.training.train import real_cache
 
-    if project is not None:
-        if gt_depth is None:
-            raise InputError("--project needs --gt-depth, the folder of its ground-truth depth.")
-        path = colmap_project_to_cache(project, gt_depth, cache, size, gt_scale)
-        console.print(f"training also on {project} ({path.name})")
+    projects = list(projects or [])
+    if gt_depth is not None:
+        if len(projects) != 1:
+            raise InputError("--gt-depth goes with exactly one --project.")
+        path = colmap_project_to_cache(projects[0], gt_depth, cache, size, gt_scale)
+        console.print(f"training also on {projects[0]} ({path.name})")
+        projects = []
+    for project in projects:
+        with console.status(f"reading the sparse points of {project}"):
+            path = sparse_project_to_cache(project, real_cache(cache), size)
+        console.print(f"training also on {project}, supervised by its sparse points "
+                      f"({path.name})")
     if mvsnet is not None:
         if not mvsnet.is_dir():
             raise InputError(f"--mvsnet {mvsnet} is not a folder.")

@@ -3,7 +3,8 @@
 A cache folder holds one ``scene_XXXXXX.npz`` per synthetic scene (deterministic by seed), or
 samples come from COLMAP projects with ground-truth depth. Each sample is a dict of tensors:
 ``images`` (V, 3, H, W) float in [0, 1], ``K`` (V, 3, 3), ``cam_from_world`` (V, 4, 4),
-``depth`` (H, W) ground truth of the reference (0 = none), ``depth_min``, ``depth_max`` ().
+``depth`` (H, W) ground truth of the reference (0 = none), ``depth_min``, ``depth_max`` (),
+``sparse`` () bool: ``depth`` holds sparse points only (a real project, ``sparse_projects``).
 
 Convention: COLMAP pixel centres; a crop at ``(x0, y0)`` shifts the principal point by
 ``-(x0, y0)``, a resize by ``s`` scales rows 0-1 of ``K`` by ``s``.
@@ -143,7 +144,9 @@ def make_sample(
 ) -> dict[str, torch.Tensor]:
     """One training sample from a scene's arrays (random reference unless given)."""
     num = len(arrays["images"])
-    ref = int(rng.integers(num)) if ref is None else ref
+    if ref is None:  # sparse projects list the images with enough points to supervise
+        refs = arrays.get("references")
+        ref = int(rng.integers(num)) if refs is None else int(refs[rng.integers(len(refs))])
     centers = np.stack([-(t[:3, :3].T @ t[:3, 3]) for t in arrays["cam_from_world"]])
     directions = arrays["cam_from_world"][:, 2, :3]
     pool = select_from_scores(
@@ -187,6 +190,7 @@ def make_sample(
         "depth": torch.from_numpy(np.ascontiguousarray(depth)).float(),
         "depth_min": torch.tensor(dmin, dtype=torch.float32),
         "depth_max": torch.tensor(dmax, dtype=torch.float32),
+        "sparse": torch.tensor(bool(arrays.get("sparse_depth", False))),
     }
 
 

@@ -45,6 +45,35 @@ def depth_pyramid(depth: torch.Tensor, levels: int,
     return out
 
 
+def sparse_depth_pyramid(depth: torch.Tensor, levels: int) -> list[torch.Tensor]:
+    """Sparse ground truth per level, finest first: the mean of the valid depths of each 2x2
+    block (0 where the block has none).
+
+    Shapes: depth (B, H, W), H, W multiples of ``2**levels``. For maps that hold a few scattered
+    points (sparse SfM points): a block rarely holds two, so nothing is averaged across edges.
+    """
+    out = [depth]
+    for _ in range(levels):
+        d = out[-1][:, None]
+        valid = (d > 0).float()
+        total, count = F.avg_pool2d(d * valid, 2), F.avg_pool2d(valid, 2)
+        out.append(torch.where(count > 0, total / count.clamp(min=1e-9),
+                               torch.zeros_like(total))[:, 0])
+    return out
+
+
+def ground_truth_pyramid(depth: torch.Tensor, sparse: torch.Tensor | None, levels: int,
+                         tolerance: float = GT_BLOCK_TOLERANCE) -> list[torch.Tensor]:
+    """Per sample, :func:`depth_pyramid` (dense maps) or :func:`sparse_depth_pyramid`
+    (``sparse`` True). Shapes: depth (B, H, W), sparse (B,) bool or None (all dense)."""
+    dense = depth_pyramid(depth, levels, tolerance)
+    if sparse is None or not bool(sparse.any()):
+        return dense
+    points = sparse_depth_pyramid(depth, levels)
+    pick = sparse.view(-1, 1, 1)
+    return [torch.where(pick, p, d) for p, d in zip(points, dense, strict=True)]
+
+
 def plane_units(target: torch.Tensor, hypotheses: torch.Tensor | None, coarse: bool,
                 inverse: bool, depth_min: torch.Tensor, depth_max: torch.Tensor,
                 coarse_planes: int = 48) -> torch.Tensor:
@@ -52,7 +81,8 @@ def plane_units(target: torch.Tensor, hypotheses: torch.Tensor | None, coarse: b
 
     Shapes: target (B, H, W); hypotheses (B, D, H', W') with H' >= H, W' >= W (padded levels
     are cropped; not needed for the coarse level); depth_min/max (B,). ``coarse_planes``
-    inverse-depth planes are ``Delta(1/d)`` apart, which at depth ``d`` is ``d^2 Delta(1/d)``.
+    inverse-depth planes are ``Delta(1/d)`` apart, which at depth ``d`` is ``d^2 Delta(1/d)``;
+    residual planes are one step apart at their centre depth, rescaled to the true depth.
     """
     h, w = target.shape[-2:]
     if coarse:
@@ -63,8 +93,14 @@ def plane_units(target: torch.Tensor, hypotheses: torch.Tensor | None, coarse: b
         else:
             spacing = ((hi - lo) / (num - 1)).expand_as(target)
     else:
+        # The residual step is one pixel of epipolar motion at the upsampled (predicted) depth
+        # d_up, and one pixel spans a depth that grows as d^2: at the true depth it is
+        # step * (d_gt / d_up)^2. Without that factor, pixels predicted too far would count
+        # in larger units, and the loss would reward predicting far.
         hyp = hypotheses[:, :, :h, :w]
-        spacing = (hyp[:, -1] - hyp[:, 0]) / (hyp.shape[1] - 1)
+        step = (hyp[:, -1] - hyp[:, 0]) / (hyp.shape[1] - 1)
+        centre = hyp.mean(1).clamp(min=1e-9)
+        spacing = step * (target / centre).square()
     return spacing.detach().clamp(min=1e-4 * target.detach().clamp(min=1e-9))
 
 

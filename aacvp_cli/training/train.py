@@ -37,7 +37,7 @@ from aacvp_cli.training.losses import (
     GT_BLOCK_TOLERANCE,
     LOSS_UNITS,
     depth_metrics,
-    depth_pyramid,
+    ground_truth_pyramid,
     multilevel_loss,
 )
 
@@ -77,10 +77,13 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    real_share: float = 0.0  # share of batches drawn from the sparse real projects
     loss_units: str = "planes"  # see training.losses
     gt_tolerance: float = GT_BLOCK_TOLERANCE  # coarse ground truth: 2x2 blocks within this
 
     def __post_init__(self):
+        if not 0.0 <= self.real_share <= 1.0:
+            raise InputError(f"--real-share must be between 0 and 1, not {self.real_share}.")
         if self.loss_units not in LOSS_UNITS:
             raise InputError(f"loss units must be one of {', '.join(LOSS_UNITS)}, "
                              f"not {self.loss_units!r}.")
@@ -90,6 +93,11 @@ class TrainConfig:
         data["out_dir"], data["cache_dir"] = str(self.out_dir), str(self.cache_dir)
         data["init_weights"] = str(self.init_weights) if self.init_weights else None
         return json.dumps(data, indent=2)
+
+
+def real_cache(cache_dir: Path) -> Path:
+    """Where the sparse real projects of a cache live (not sampled as synthetic scenes)."""
+    return Path(cache_dir) / "real"
 
 
 def prepare_validation(cfg: TrainConfig) -> list[Path]:
@@ -109,7 +117,7 @@ def run_batch(model: AACVPMVSNet, batch: dict, cfg: TrainConfig):
     depth_cfg = DepthConfig().for_network(model.config)
     out = model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_min"],
                 batch["depth_max"], levels=cfg.levels, depth_config=depth_cfg)
-    gt = depth_pyramid(batch["depth"], cfg.levels, cfg.gt_tolerance)
+    gt = ground_truth_pyramid(batch["depth"], batch.get("sparse"), cfg.levels, cfg.gt_tolerance)
     loss, parts = multilevel_loss(
         out["depths"], gt, batch["depth_min"], batch["depth_max"], depth_cfg.coarse_planes,
         cfg.loss_units, out["hypotheses"], bool(depth_cfg.inverse_depth))
@@ -148,6 +156,8 @@ class Trainer:
         self.iteration, self.best = 0, float("inf")
         self.rng = np.random.default_rng(cfg.seed)
         self.train_paths: list[Path] = []
+        self.real_paths: list[Path] = []
+        self._real_arrays: dict[Path, dict] = {}  # a few projects: kept decompressed
         #: Iterations the ``--init`` weights had already been trained for (0 without).
         self.init_iterations = 0
         if resume and (Path(cfg.out_dir) / "last.pt").exists():
@@ -207,22 +217,38 @@ class Trainer:
     def refresh_scenes(self) -> int:
         """Re-list the training cache (a generator may still be adding scenes)."""
         self.train_paths = list_cached(self.cfg.cache_dir)
+        self.real_paths = list_cached(real_cache(self.cfg.cache_dir))
         return len(self.train_paths)
+
+    def _draw_scene(self, real: bool) -> dict:
+        """The arrays of a random training scene (a real project when ``real``)."""
+        if not real:
+            path = self.train_paths[int(self.rng.integers(len(self.train_paths)))]
+            return load_scene_arrays(path)
+        path = self.real_paths[int(self.rng.integers(len(self.real_paths)))]
+        if path not in self._real_arrays:
+            self._real_arrays[path] = load_scene_arrays(path)
+        return self._real_arrays[path]
 
     def step(self) -> dict:
         """One iteration on a random batch; returns loss, per-level losses, lr, seconds."""
         start = time.perf_counter()
         samples = []
         sample_cfg = SampleConfig(self.cfg.num_views, self.cfg.size)
+        # The draw only happens with real projects, so synthetic-only runs keep their stream.
+        real = bool(self.real_paths) and self.cfg.real_share > 0 and (
+            self.rng.random() < self.cfg.real_share)
         while len(samples) < self.cfg.batch_size:
-            path = self.train_paths[int(self.rng.integers(len(self.train_paths)))]
             try:
-                samples.append(make_sample(load_scene_arrays(path), sample_cfg, self.rng))
+                samples.append(make_sample(self._draw_scene(real), sample_cfg, self.rng))
             except ValueError as exc:  # a damaged cache file: skip it, keep training
                 log.warning("%s", exc)
         batch = collate(samples, self.device)
         _, _, loss, parts = run_batch(self.model, batch, self.cfg)
         self.optimizer.zero_grad(set_to_none=True)
+        if not loss.requires_grad:  # no ground truth in any crop (sparse points all outside)
+            log.info("no ground truth in the batch at iteration %d: skipped", self.iteration)
+            return self._result(float("nan"), parts, start)
         if not torch.isfinite(loss):  # never let one bad batch poison the weights
             log.warning("non-finite loss at iteration %d: batch skipped", self.iteration)
             return self._result(float("nan"), parts, start)

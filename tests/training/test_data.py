@@ -77,6 +77,9 @@ def test_plane_units_follow_the_inverse_planes():
     assert torch.allclose(unit, torch.full_like(gt, 1.0))
     hyp = gt[:, None] + torch.tensor([-1.5, -0.5, 0.5, 1.5])[None, :, None, None] * 0.1
     assert torch.allclose(plane_units(gt, hyp, False, True, lo, hi), torch.full_like(gt, 0.1))
+    # planes centred at twice the true depth: one step there is a quarter step at the truth
+    assert torch.allclose(plane_units(gt, 2 * hyp, False, True, lo, hi),
+                          torch.full_like(gt, 0.2 / 4))
 
 
 @pytest.mark.parametrize("units", ["planes", "relative", "range"])
