@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "aacvp_cli.cli.fuse",
     "aacvp_cli.cli.synth",
     "aacvp_cli.cli.train",
+    "aacvp_cli.cli.adapt",
     "aacvp_cli.cli.views",
     "aacvp_cli.cli.export",
     "aacvp_cli.cli.eval",

@@ -217,11 +217,20 @@ def reconstruct_command(
     threads: ThreadsOpt = None,
     overwrite: OverwriteOpt = False,
     no_fuse: Annotated[bool, typer.Option("--no-fuse", help="Stop after the depth maps.")] = False,
+    adapt: Annotated[float | None, typer.Option(
+        "--adapt", min=0.01, help="First fine-tune the network on this project for this many "
+        "minutes (aacvp adapt); its weights are used when they validate better.")] = None,
 ) -> None:
     """Depth maps of every registered image (or --refs), then the fused cloud (scene.ply).
 
     Resumable: a rerun skips images whose outputs exist and match run.json's config hash.
     """
+    if adapt is not None:
+        from aacvp_cli.cli.adapt import run_adapt
+
+        result = run_adapt(project, out, images, weights, adapt, device, threads)
+        if result.kept:
+            weights = Path(result.path)
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
                           max_memory=max_memory, precision=precision, device=device,
                           threads=threads, depth_range=depth_range)

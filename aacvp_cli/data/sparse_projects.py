@@ -84,7 +84,8 @@ def sparse_project_arrays(project: Path, cache: Path, size: tuple[int, int],
     """The cache arrays of a COLMAP project with sparse-point depth (see the module).
 
     ``size``: (W, H) of the training samples; ``held_out``: (N,) bool over the scene's points
-    (``scene.points`` order) never written into ``depths``. Undistorted images (non-pinhole
+    (``scene.points`` order) never written into ``depths``; the reliable ones go to
+    ``held_out_depths`` (V, H, W) instead, for validation. Undistorted images (non-pinhole
     cameras) go to ``cache/undistorted/<project name>``.
     """
     from aacvp_cli.scene.colmap import load_scene, read_reconstruction
@@ -97,11 +98,11 @@ def sparse_project_arrays(project: Path, cache: Path, size: tuple[int, int],
         raise InputError(f"{project} has {len(scene.views)} registered images; training on a "
                          "project needs at least 3.")
     rec = read_reconstruction(scene.model_dir)
-    keep = reliable_points(rec, scene.point_ids, min_track, max_error)
-    if held_out is not None:
-        keep &= ~held_out
+    reliable = reliable_points(rec, scene.point_ids, min_track, max_error)
+    keep = reliable & ~held_out if held_out is not None else reliable
+    check = reliable & held_out if held_out is not None else None
     target_short = upscale * min(size)
-    out_images, out_depths, Ks, used = [], [], [], []
+    out_images, out_depths, Ks, used, checks = [], [], [], [], []
     for view in scene.views:
         scale = min(1.0, target_short / min(view.width, view.height))
         new_w, new_h = int(round(view.width * scale)), int(round(view.height * scale))
@@ -114,9 +115,12 @@ def sparse_project_arrays(project: Path, cache: Path, size: tuple[int, int],
         K = view.K.copy()
         K[0] *= new_w / view.width
         K[1] *= new_h / view.height
-        rows = scene.point_index(view.point_ids)
-        rows = rows[keep[rows]]
+        seen = scene.point_index(view.point_ids)
+        rows = seen[keep[seen]]
         depth = sparse_depth_image(scene.points[rows], K, view.cam_from_world, new_w, new_h)
+        if check is not None:
+            checks.append(sparse_depth_image(scene.points[seen[check[seen]]], K,
+                                             view.cam_from_world, new_w, new_h))
         out_images.append(rgb), out_depths.append(depth), Ks.append(K)
         used.append(int((depth > 0).sum()) >= MIN_POINTS_PER_IMAGE)
     if len({im.shape for im in out_images}) != 1:
@@ -127,11 +131,14 @@ def sparse_project_arrays(project: Path, cache: Path, size: tuple[int, int],
     scores, shared = scene_score_matrix(scene)
     lengths = np.array([len(t) for t in scene.tracks], np.int64)
     flat = np.concatenate(scene.tracks) if scene.tracks else np.zeros(0, np.int64)
+    extra = {} if check is None else {"held_out_depths": np.stack(checks).astype(np.float32)}
     return {
+        **extra,
         "images": np.stack(out_images), "depths": np.stack(out_depths).astype(np.float32),
         "K": np.stack(Ks), "cam_from_world": np.stack([v.cam_from_world for v in scene.views]),
         "points": scene.points, "track_lengths": lengths, "track_views": flat.astype(np.int64),
         "scores": scores, "shared": shared, "sparse_depth": np.array(True),
+        "names": np.array([v.name for v in scene.views]),
         "references": np.flatnonzero(used).astype(np.int64),
     }
 

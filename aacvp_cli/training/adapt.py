@@ -1,0 +1,239 @@
+"""``aacvp adapt``: fine-tune the network on one project's own photographs, without labels.
+
+1. A seeded random share of the project's sparse points (``held_out``, default 10 %) is set
+   aside before anything else: no loss ever sees them.
+2. The remaining reliable points (tracks of 3+ images, low reprojection error) give metric
+   depth at their pixels (``data.sparse_projects``); the images give photometric consistency
+   of the warped sources and edge-aware smoothness (``training.photometric``).
+3. Training crops of the project's images (no colour jitter: the photometric term needs the
+   real brightness) run for a time budget; BatchNorm keeps its running statistics (batches
+   of one project are too small and too alike to re-estimate them).
+4. Every ``val_every`` steps and at the end, the held-out points score the depth maps of a
+   fixed set of references (at the cache resolution, the full views and their best sources):
+   the share within 1 % relative depth. The best state is kept; ``adapted.pt`` is written
+   only when it beats the score before training, and the record says so either way.
+
+Convention: COLMAP pixels throughout (see ``data.sparse_projects``).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from aacvp_cli.config import DepthConfig
+from aacvp_cli.data.datasets import SampleConfig, make_sample
+from aacvp_cli.data.sparse_projects import held_out_split, sparse_project_arrays
+from aacvp_cli.errors import InputError
+from aacvp_cli.inference.images import auto_levels
+from aacvp_cli.io.atomic import atomic_write_text
+from aacvp_cli.network.checkpoint import (
+    DEFAULT_WEIGHTS,
+    file_sha256,
+    model_from_payload,
+    read_checkpoint,
+    save_checkpoint,
+)
+from aacvp_cli.network.fast_inference import resolve_precision
+from aacvp_cli.training.photometric import photometric_loss, smoothness_loss
+from aacvp_cli.training.train import TrainConfig, collate, run_batch
+
+log = logging.getLogger(__name__)
+#: Held-out points a project needs for the validation to mean something.
+MIN_HELD_OUT = 100
+#: References scored at each validation (evenly spread over the project).
+VALIDATION_REFERENCES = 12
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """minutes: time budget of the fine-tuning; held_out: share of points kept for validation;
+    size: (W, H) of the training crops; photometric / smoothness: loss weights (0: off);
+    val_every: steps between validations."""
+
+    minutes: float = 10.0
+    held_out: float = 0.1
+    seed: int = 0
+    lr: float = 1e-4
+    batch_size: int = 2
+    size: tuple[int, int] = (160, 128)
+    views: int = 3
+    photometric: float = 1.0
+    smoothness: float = 1e-3
+    val_every: int = 50
+    precision: str = "auto"
+    device: str = "cpu"
+
+
+@dataclass
+class AdaptResult:
+    """What an adaptation did; ``kept`` says whether ``adapted.pt`` was written."""
+
+    project: str
+    weights: str
+    weights_sha256: str
+    before: float
+    after: float
+    kept: bool
+    iterations: int
+    minutes: float
+    held_out_points: int
+    validation_references: list[str]
+    history: list[dict] = field(default_factory=list)
+    config: dict = field(default_factory=dict)
+    path: str | None = None
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2) + "\n"
+
+
+def held_out_score(model, arrays: dict, refs: list[int], views: int = 5) -> float:
+    """Share of the held-out points of ``refs`` whose depth is within 1 % (eval mode).
+
+    Each reference runs at the arrays' resolution with its best ``views - 1`` sources and the
+    pyramid levels inference would use at that size.
+    """
+    depth_cfg = SampleConfig(views, arrays["images"].shape[2:0:-1], 1.0, False, views - 1)
+    height = arrays["images"].shape[1]
+    was_training = model.training
+    model.eval()
+    hits = total = 0
+    with torch.no_grad():
+        for ref in refs:
+            sample = make_sample(arrays, depth_cfg, np.random.default_rng(0), ref=ref)
+            batch = collate([sample], "cpu")
+            out = model(batch["images"], batch["K"], batch["cam_from_world"],
+                        batch["depth_min"], batch["depth_max"], levels=auto_levels(height),
+                        depth_config=DepthConfig())
+            truth = torch.from_numpy(arrays["held_out_depths"][ref])
+            pred = out["depths"][0][0]
+            ok = truth > 0
+            rel = (pred[ok] - truth[ok]).abs() / truth[ok]
+            hits += int((rel < 0.01).sum())
+            total += int(ok.sum())
+    model.train(was_training)
+    return hits / total if total else float("nan")
+
+
+def _validation_refs(arrays: dict) -> list[int]:
+    counts = (arrays["held_out_depths"] > 0).reshape(len(arrays["images"]), -1).sum(1)
+    usable = np.flatnonzero(counts >= 5)
+    if len(usable) <= VALIDATION_REFERENCES:
+        return [int(i) for i in usable]
+    picks = np.linspace(0, len(usable) - 1, VALIDATION_REFERENCES).round().astype(int)
+    return [int(usable[i]) for i in picks]
+
+
+def _freeze_batchnorm(model) -> None:
+    for module in model.modules():
+        if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+            module.eval()
+
+
+def prepare_project(project: Path, work: Path, cfg: AdaptConfig,
+                    images: Path | None = None) -> tuple[dict, list[int], int]:
+    """The project's arrays with the held-out split, the validation references and the number
+    of held-out points (InputError when the project is too small to hold any out)."""
+    from aacvp_cli.scene.colmap import load_scene
+
+    scene = load_scene(project, images=images, out_dir=work, check_images=False)
+    held = held_out_split(len(scene.points), cfg.held_out, cfg.seed)
+    if held.sum() < MIN_HELD_OUT or len(scene.views) < cfg.views:
+        raise InputError(
+            f"{project} has {len(scene.points)} sparse points in {len(scene.views)} images: "
+            f"too few to hold out {MIN_HELD_OUT} points for validation; adapt needs a larger "
+            f"project (or a larger --held-out).")
+    arrays = sparse_project_arrays(project, work, cfg.size, images=images, held_out=held)
+    refs = _validation_refs(arrays)
+    if not refs:
+        raise InputError(f"{project}: no image sees enough held-out points to validate.")
+    return arrays, refs, int(held.sum())
+
+
+def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None = None,
+          images: Path | None = None, on_step: Callable[[dict], None] | None = None,
+          prepared: tuple[dict, list[int], int] | None = None) -> AdaptResult:
+    """Fine-tune ``weights`` (default: the shipped file) on ``project``; see the module.
+
+    ``prepared``: what :func:`prepare_project` returned, when already called (it raises the
+    input errors, so a caller can run it before showing progress).
+    Writes ``out_dir/adapted.pt`` (when the held-out score improved) and ``out_dir/adapt.json``.
+    Ctrl-C stops the fine-tuning early and keeps the best state so far.
+    """
+    weights = Path(weights) if weights is not None else DEFAULT_WEIGHTS
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    arrays, refs, held_points = prepared or prepare_project(project, out_dir, cfg, images)
+    payload = read_checkpoint(weights)
+    model = model_from_payload(payload, weights).to(cfg.device)
+    model.amp_dtype = resolve_precision(cfg.precision, cfg.device)
+    train_cfg = TrainConfig(out_dir=out_dir, cache_dir=out_dir, levels=1, num_views=cfg.views,
+                            size=cfg.size, network=model.config)
+    before = held_out_score(model, arrays, refs)
+    best_score, best_state = before, copy.deepcopy(model.state_dict())
+    history = [{"iteration": 0, "held_out_within_1pct": before}]
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    rng = np.random.default_rng(cfg.seed)
+    sample_cfg = SampleConfig(cfg.views, cfg.size, scale_jitter=1.25, colour_jitter=False)
+    model.train()
+    _freeze_batchnorm(model)
+    start, iteration, score = time.monotonic(), 0, before
+    try:
+        while time.monotonic() - start < 60 * cfg.minutes:
+            batch = collate([make_sample(arrays, sample_cfg, rng)
+                             for _ in range(cfg.batch_size)], cfg.device)
+            out, _, loss, _ = run_batch(model, batch, train_cfg)
+            depth = out["depths"][0]
+            if cfg.photometric > 0:
+                photo, _ = photometric_loss(batch["images"], batch["K"],
+                                            batch["cam_from_world"], depth)
+                loss = loss + cfg.photometric * photo
+            if cfg.smoothness > 0:
+                loss = loss + cfg.smoothness * smoothness_loss(depth, batch["images"][:, 0])
+            optimizer.zero_grad(set_to_none=True)
+            if loss.requires_grad and torch.isfinite(loss):
+                loss.backward()
+                if torch.isfinite(torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)):
+                    optimizer.step()
+            iteration += 1
+            info = {"iteration": iteration, "loss": float(loss.detach()), "score": score,
+                    "before": before, "elapsed": time.monotonic() - start}
+            if iteration % cfg.val_every == 0:
+                score = info["score"] = held_out_score(model, arrays, refs)
+                history.append({"iteration": iteration, "held_out_within_1pct": score})
+                if score > best_score:
+                    best_score, best_state = score, copy.deepcopy(model.state_dict())
+            if on_step is not None:
+                on_step(info)
+    except KeyboardInterrupt:
+        log.warning("adapt interrupted at iteration %d: keeping the best state so far", iteration)
+    if iteration % cfg.val_every:
+        score = held_out_score(model, arrays, refs)
+        history.append({"iteration": iteration, "held_out_within_1pct": score})
+        if score > best_score:
+            best_score, best_state = score, copy.deepcopy(model.state_dict())
+    kept = best_score > before
+    result = AdaptResult(
+        project=str(Path(project).resolve()), weights=str(weights),
+        weights_sha256=file_sha256(weights), before=before, after=best_score, kept=kept,
+        iterations=iteration, minutes=(time.monotonic() - start) / 60,
+        held_out_points=held_points,
+        validation_references=[str(arrays["names"][i]) for i in refs], history=history,
+        config={**asdict(cfg), "size": list(cfg.size)})
+    if kept:
+        model.load_state_dict(best_state)
+        path = out_dir / "adapted.pt"
+        save_checkpoint(path, model, {"adapt": json.loads(result.to_json()),
+                                      "iteration": payload.get("iteration"),
+                                      "init_iterations": payload.get("init_iterations")})
+        result.path = str(path)
+    atomic_write_text(out_dir / "adapt.json", result.to_json())
+    return result

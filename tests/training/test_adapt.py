@@ -1,0 +1,61 @@
+"""``aacvp adapt``: the keep-or-not decision, the record, and its input errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from aacvp_cli.data.synthetic import generate_scene, write_colmap_project
+from aacvp_cli.network.checkpoint import load_model
+from aacvp_cli.training import adapt as adapt_module
+from aacvp_cli.training.adapt import AdaptConfig, adapt
+from tests.cli.helpers import assert_input_error, run
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory):
+    scene = generate_scene(11, 6, (128, 96))
+    return write_colmap_project(scene, tmp_path_factory.mktemp("adapt") / "project")
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    from tests.inference.helpers import random_checkpoint
+
+    torch.set_num_threads(1)
+    return random_checkpoint(tmp_path_factory.mktemp("w") / "random.pt")
+
+
+def _cfg(**change) -> AdaptConfig:
+    base = dict(minutes=0.05, held_out=0.4, size=(64, 48), val_every=2, precision="fp32")
+    return AdaptConfig(**{**base, **change})
+
+
+def test_weights_are_kept_unchanged_when_validation_does_not_improve(project, weights,
+                                                                     tmp_path):
+    result = adapt(project, tmp_path / "run", _cfg(lr=0.0), weights=weights)
+    assert result.iterations > 0 and not result.kept and result.after == result.before
+    assert not (tmp_path / "run" / "adapted.pt").exists()
+    record = json.loads((tmp_path / "run" / "adapt.json").read_text())
+    assert record["kept"] is False and record["held_out_points"] >= 100
+    assert len(record["history"]) >= 2
+
+
+def test_a_better_held_out_score_keeps_the_best_state(project, weights, tmp_path,
+                                                      monkeypatch):
+    scores = iter([0.1, 0.3, 0.2] + [0.2] * 1000)
+    monkeypatch.setattr(adapt_module, "held_out_score", lambda *args, **kw: next(scores))
+    result = adapt(project, tmp_path / "run", _cfg(minutes=0.02), weights=weights)
+    assert result.kept and result.before == 0.1 and result.after == 0.3
+    model = load_model(tmp_path / "run" / "adapted.pt")  # a checkpoint like any other
+    assert model.config == load_model(weights).config
+    record = torch.load(tmp_path / "run" / "adapted.pt", weights_only=False)["adapt"]
+    assert record["before"] == 0.1 and record["weights_sha256"]
+
+
+def test_too_few_points_to_hold_out_is_an_input_error(project, weights, tmp_path):
+    result = run("adapt", str(project), "--weights", str(weights), "--minutes", "0.01",
+                 "--held-out", "0.05", "--out", str(tmp_path / "run"))
+    assert_input_error(result, "too few to hold out")
