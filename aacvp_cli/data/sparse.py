@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from aacvp_cli.data.cameras import camera_centres
+from aacvp_cli.geometry.camera import world_to_pixels
 
 #: Relative depth agreement for a point to count as visible in a view.
 VISIBILITY_TOLERANCE = 1e-3
@@ -25,13 +26,6 @@ def _unproject(K, cam_from_world, uv, depth) -> np.ndarray:
     return (cam - translation) @ rotation
 
 
-def _project(K, cam_from_world, points):
-    """(n, 3) world points to ((n, 2) pixels, (n,) z-depth). Convention: COLMAP pixel centres."""
-    cam = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    z = cam[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = (cam @ K.T)[:, :2] / z[:, None]
-    return uv, z
 
 
 def visibility(renderer, K, cam_from_world, size, points, margin: float = 1.0):
@@ -45,7 +39,7 @@ def visibility(renderer, K, cam_from_world, size, points, margin: float = 1.0):
     seen = np.zeros((len(K), len(points)), bool)
     pixels = np.zeros((len(K), len(points), 2))
     for view in range(len(K)):
-        uv, z = _project(K[view], cam_from_world[view], points)
+        uv, z = world_to_pixels(points, K[view], cam_from_world[view])
         inside = (z > 0) & np.all(uv >= margin, axis=1)
         inside &= (uv[:, 0] < width - margin) & (uv[:, 1] < height - margin)
         directions = (points[inside] - centres[view]) / z[inside, None]

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from aacvp_cli.errors import InputError
+from aacvp_cli.geometry.camera import world_to_pixels
 from aacvp_cli.io.atomic import atomic_open
 from aacvp_cli.io.images import read_image_rgb
 
@@ -56,12 +57,11 @@ def sparse_depth_image(points: np.ndarray, K: np.ndarray, cam_from_world: np.nda
     depth = np.zeros((height, width), np.float32)
     if not len(points):
         return depth
-    cam = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    front = cam[:, 2] > 0
-    uvw = cam[front] @ K.T
-    z = cam[front, 2]
-    cols = np.floor(uvw[:, 0] / uvw[:, 2]).astype(np.int64)
-    rows = np.floor(uvw[:, 1] / uvw[:, 2]).astype(np.int64)
+    uv, z = world_to_pixels(points, K, cam_from_world)
+    front = z > 0
+    uv, z = uv[front], z[front]
+    cols = np.floor(uv[:, 0]).astype(np.int64)
+    rows = np.floor(uv[:, 1]).astype(np.int64)
     inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
     cols, rows, z = cols[inside], rows[inside], z[inside]
     order = np.argsort(-z)  # far first, so the nearest point of a pixel is written last

@@ -25,6 +25,7 @@ import numpy as np
 
 from aacvp_cli.errors import InputError
 from aacvp_cli.evaluation.maps import collect_maps, processed_camera, read_depth, scaled_K
+from aacvp_cli.geometry.camera import world_to_pixels
 
 LEVELS = (0.01, 0.02, 0.05)
 FLAG_DROP = 0.2
@@ -106,12 +107,9 @@ def sample_at_points(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarra
 
     Convention: COLMAP pixels; pixel ``(col, row)`` covers ``[col, col + 1) x [row, row + 1)``.
     """
-    cam = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    z = cam[:, 2]
+    uv, z = world_to_pixels(points, K, cam_from_world)
     height, width = depth.shape
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uvw = cam @ np.asarray(K).T
-        u, v = uvw[:, 0] / z, uvw[:, 1] / z
+    u, v = uv[:, 0], uv[:, 1]
     ok = (z > 0) & np.isfinite(u) & np.isfinite(v)
     ok &= (u >= 0) & (u < width) & (v >= 0) & (v < height)
     cols = np.where(ok, np.floor(np.where(ok, u, 0)), 0).astype(np.int64)

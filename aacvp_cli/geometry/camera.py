@@ -1,13 +1,21 @@
-"""Pinhole projection helpers (numpy and torch).
+"""Pinhole projection helpers (numpy, and torch for the pixel grid).
+
+The one place where world points become pixels (``world_to_pixels``): scene ranges, image
+registration, the sparse check and training data all project through it.
 
 Convention: COLMAP pixels: origin at the image corner, pixel centres at ``u + 0.5``; so
-resizing an image by ``s`` is exactly ``K[:2] *= s``.
+resizing an image by ``s`` is exactly ``K[:2] *= s``. torch is imported only by the functions
+that make tensors, so numpy-only commands do not pay for it.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 
 def scale_intrinsics(K: np.ndarray | torch.Tensor, sx: float, sy: float | None = None):
@@ -16,17 +24,22 @@ def scale_intrinsics(K: np.ndarray | torch.Tensor, sx: float, sy: float | None =
     Convention: pixel-centre (COLMAP); valid for any ``(..., 3, 3)`` array or tensor.
     """
     sy = sx if sy is None else sy
-    out = K.clone() if isinstance(K, torch.Tensor) else np.array(K, dtype=np.float64, copy=True)
+    is_tensor = type(K).__module__.startswith("torch")
+    out = K.clone() if is_tensor else np.array(K, dtype=np.float64, copy=True)
     out[..., 0, :] *= sx
     out[..., 1, :] *= sy
     return out
 
 
-def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
-    """(3, H*W) homogeneous pixel centres ``(u + 0.5, v + 0.5, 1)``, row-major.
+def pixel_grid(height: int, width: int, device=None, dtype=None) -> torch.Tensor:
+    """(3, H*W) homogeneous pixel centres ``(u + 0.5, v + 0.5, 1)``, row-major (float32 unless
+    ``dtype``).
 
     Convention: pixel-centre (COLMAP).
     """
+    import torch
+
+    dtype = torch.float32 if dtype is None else dtype
     v, u = torch.meshgrid(
         torch.arange(height, device=device, dtype=dtype) + 0.5,
         torch.arange(width, device=device, dtype=dtype) + 0.5,
@@ -46,6 +59,18 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarr
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = uvw[:, :2] / z[:, None]
     return uv, z
+
+
+def world_to_pixels(points: np.ndarray, K: np.ndarray,
+                    cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) world points to ((N, 2) pixels, (N,) z-depth) in the camera ``(K, cam_from_world)``.
+
+    Points behind the camera keep their (meaningless) pixel and a z <= 0; z = 0 gives inf/nan
+    pixels without a warning: callers select ``z > 0`` (and the image bounds) themselves.
+    Convention: pixel-centre (COLMAP): the image covers ``[0, W] x [0, H]``.
+    """
+    return project(transform(np.asarray(points, np.float64), cam_from_world),
+                   np.asarray(K, np.float64))
 
 
 def unproject(uv: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:

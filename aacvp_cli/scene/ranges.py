@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aacvp_cli.errors import InputError
+from aacvp_cli.geometry.camera import world_to_pixels
 from aacvp_cli.scene.model import Scene
 
 log = logging.getLogger(__name__)
@@ -85,14 +86,12 @@ def point_depths(scene: Scene, ref: int, rows: np.ndarray, in_image: bool) -> np
     Convention: COLMAP pixels (the image covers ``[0, W] x [0, H]``).
     """
     view = scene.views[ref]
-    cam = scene.points[rows] @ view.cam_from_world[:3, :3].T + view.cam_from_world[:3, 3]
-    z = cam[:, 2]
+    uv, z = world_to_pixels(scene.points[rows], view.K, view.cam_from_world)
     keep = z > 0
     if in_image:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uvw = cam @ view.K.T
-            u, v = uvw[:, 0] / z, uvw[:, 1] / z
-        keep &= (u >= 0) & (u <= view.width) & (v >= 0) & (v <= view.height)
+        u, v = uv[:, 0], uv[:, 1]
+        with np.errstate(invalid="ignore"):
+            keep &= (u >= 0) & (u <= view.width) & (v >= 0) & (v <= view.height)
     return z[keep]
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from aacvp_cli.geometry.camera import world_to_pixels
 from aacvp_cli.scene.model import Scene
 
 #: An image is misregistered above this many times the project's median error ...
@@ -44,12 +45,10 @@ def reprojection_errors(scene: Scene) -> np.ndarray:
         rows = scene.point_index(ids[known])
         if not len(rows):
             continue
-        cam = scene.points[rows] @ view.cam_from_world[:3, :3].T + view.cam_from_world[:3, 3]
-        front = cam[:, 2] > 0
-        uvw = cam[front] @ view.K.T
-        if len(uvw):
-            errors[index] = float(np.linalg.norm(uvw[:, :2] / uvw[:, 2:] - xy[front],
-                                                 axis=1).mean())
+        uv, z = world_to_pixels(scene.points[rows], view.K, view.cam_from_world)
+        front = z > 0
+        if front.any():
+            errors[index] = float(np.linalg.norm(uv[front] - xy[front], axis=1).mean())
     return errors
 
 

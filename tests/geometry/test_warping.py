@@ -137,3 +137,24 @@ def test_opencv_warp_perspective_agrees_with_the_plane_homography():
     naive = np.abs(opencv(homography) - warped)[inner]  # forgetting the half-pixel shift
     assert error.max() < 1e-4
     assert naive.mean() > 1e-2  # the half-pixel convention matters
+
+
+def test_world_to_pixels_matches_opencv_project_points():
+    """The one world-to-pixel projection against cv2.projectPoints (no distortion); OpenCV's
+    pixel origin is the same corner, so COLMAP and OpenCV pixels agree with the same K."""
+    import cv2
+    import numpy as np
+
+    from aacvp_cli.geometry.camera import world_to_pixels
+
+    rng = np.random.default_rng(3)
+    rvec = rng.normal(size=3) * 0.3
+    rotation, _ = cv2.Rodrigues(rvec)
+    cam_from_world = np.eye(4)
+    cam_from_world[:3, :3], cam_from_world[:3, 3] = rotation, [0.2, -0.1, 4.0]
+    K = np.array([[500.0, 0, 320.5], [0, 480.0, 240.25], [0, 0, 1]])
+    points = rng.uniform(-1, 1, size=(50, 3))
+    uv, z = world_to_pixels(points, K, cam_from_world)
+    expected, _ = cv2.projectPoints(points, rvec, cam_from_world[:3, 3], K, None)
+    np.testing.assert_allclose(uv, expected[:, 0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(z, (points @ rotation.T + cam_from_world[:3, 3])[:, 2])
