@@ -241,13 +241,13 @@ def reconstruct(
 
 
 def fusion_device(device: str) -> str:
-    """The device fusion runs on: the depth stage's CUDA device, else the CPU."""
-    return device if str(device).startswith("cuda") else "cpu"
+    """The device fusion runs on: a CUDA device when ``device`` names one (or ``auto`` finds
+    one), else the CPU. Takes a ``--device`` value or the depth stage's device."""
+    from aacvp_cli.inference.engine import resolve_device
+
+    resolved = resolve_device(str(device))
+    return str(resolved) if resolved.type == "cuda" else "cpu"
 
 
 def _index_of(scene: Scene, ref: str | int) -> int:
-    index = scene.view_index(ref)
-    if index < 0:
-        raise InputError(f"The image '{ref}' is not a registered image of the model; "
-                         "run `aacvp views` to list them.")
-    return index
+    return scene.require_view(ref)

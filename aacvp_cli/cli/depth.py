@@ -20,6 +20,7 @@ from aacvp_cli.cli.options import (
     LevelsOpt,
     MaxMemoryOpt,
     MaxSizeOpt,
+    NumSrcOpt,
     OutOpt,
     OverwriteOpt,
     PrecisionOpt,
@@ -41,9 +42,6 @@ SubsetOpt = Annotated[
     list[str] | None,
     typer.Option("--refs", help="Only these images (ids or names; repeatable or "
                  "comma-separated). Default: every registered image."),
-]
-NumSrcOpt = Annotated[
-    int | None, typer.Option("--num-src", help="Source views per reference (default 4).")
 ]
 
 

@@ -52,14 +52,6 @@ MaskDirOpt = Annotated[
 ]
 
 
-def fusion_device(name: str) -> str:
-    """``--device`` for fusion: a CUDA device when asked for (or auto finds one), else cpu."""
-    from aacvp_cli.inference.engine import resolve_device
-
-    device = resolve_device(name)
-    return str(device) if device.type == "cuda" else "cpu"
-
-
 def _summary(result) -> str:
     low, high = result.bbox
     box = " - ".join("(" + " ".join(f"{v:.4g}" for v in corner) + ")" for corner in (low, high))
@@ -123,6 +115,7 @@ def _fuse(project: Path, out: Path | None, run: Path | None, images: Path | None
     from aacvp_cli.inference.engine import set_threads
     from aacvp_cli.io.atomic import ensure_writable_dir
     from aacvp_cli.io.layout import OutputLayout, default_output_dir
+    from aacvp_cli.pipeline import fusion_device
     from aacvp_cli.scene.colmap import resolve_project
 
     paths = resolve_project(project, images)

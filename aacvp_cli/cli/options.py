@@ -37,7 +37,8 @@ DepthRangeOpt = Annotated[
     tuple[float, float] | None,
     typer.Option("--depth-range", help="Override the depth range of every reference: MIN MAX."),
 ]
-NumSrcOpt = Annotated[int, typer.Option("--num-src", min=1, help="Source views per reference.")]
+NumSrcOpt = Annotated[int | None, typer.Option(
+    "--num-src", help="Source views per reference (default 4, or the preset's).")]
 WeightsOpt = Annotated[
     Path | None,
     typer.Option("--weights", help="Network checkpoint (default: the shipped aacvp_synthetic.pt)."),

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 import logging
 from pathlib import Path
 
@@ -26,13 +25,7 @@ log = logging.getLogger("aacvp_cli.cli.views")
 
 def resolve_ref(scene, ref: str) -> int:
     """Index into ``scene.views`` of ``--ref`` (image id or name); suggests close names."""
-    index = scene.view_index(ref)
-    if index >= 0:
-        return index
-    names = [v.name for v in scene.views]
-    close = difflib.get_close_matches(ref, names, n=3, cutoff=0.5)
-    hint = f"did you mean {', '.join(close)}?" if close else "run `aacvp views` to list them."
-    raise InputError(f"The image '{ref}' is not a registered image of the model; {hint}")
+    return scene.require_view(ref)
 
 
 def prepare_output(project: Path, images: Path | None, out: Path | None):
@@ -87,10 +80,11 @@ def register(app: typer.Typer) -> None:
         json_out: JsonOpt = False,
         images: ImagesOpt = None,
         out: OutOpt = None,
-        num_src: NumSrcOpt = 4,
+        num_src: NumSrcOpt = None,
         depth_range: DepthRangeOpt = None,
     ) -> None:
         """Pick source views and depth ranges for every image; write views.json."""
+        from aacvp_cli.config import InferenceConfig
         from aacvp_cli.io.layout import OutputLayout
         from aacvp_cli.io.views_json import (
             ViewsFile,
@@ -106,6 +100,10 @@ def register(app: typer.Typer) -> None:
         _, out_dir = prepare_output(project, images, out)
         scene = load_scene(project, images=images, out_dir=out_dir)
         shown = None if ref is None else resolve_ref(scene, ref)
+        if num_src is None:
+            num_src = InferenceConfig().num_src
+        if num_src < 1:
+            raise InputError(f"--num-src must be at least 1 (got {num_src}).")
         entries = plan_references(scene, num_src=num_src, depth_range=depth_range)
         target = OutputLayout(out_dir).views_json
         if target.is_file():

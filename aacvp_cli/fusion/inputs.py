@@ -78,14 +78,7 @@ def resolve_refs(scene: Scene, refs: list[str] | None) -> list[int]:
     """
     if refs is None:
         return list(range(len(scene.views)))
-    indices = []
-    for ref in refs:
-        index = scene.view_index(ref)
-        if index < 0:
-            raise InputError(f"The image '{ref}' is not a registered image of the model; run "
-                             "`aacvp views` to list them.")
-        indices.append(index)
-    return list(dict.fromkeys(indices))
+    return list(dict.fromkeys(scene.require_view(ref) for ref in refs))
 
 
 def plan_inputs(

@@ -100,3 +100,17 @@ class Scene:
             if str(view.image_id) == str(ref) or view.name == str(ref):
                 return i
         return -1
+
+    def require_view(self, ref: str | int) -> int:
+        """:meth:`view_index`, or ``InputError`` naming close image names when absent."""
+        index = self.view_index(ref)
+        if index >= 0:
+            return index
+        import difflib
+
+        from aacvp_cli.errors import InputError
+
+        close = difflib.get_close_matches(str(ref), [v.name for v in self.views], n=3,
+                                          cutoff=0.5)
+        hint = f"did you mean {', '.join(close)}?" if close else "run `aacvp views` to list them."
+        raise InputError(f"The image '{ref}' is not a registered image of the model; {hint}")
