@@ -55,6 +55,9 @@ def train_command(
     real_share: Annotated[float, typer.Option(
         "--real-share", min=0.0, max=1.0,
         help="Share of batches drawn from the sparse --project projects.")] = 0.25,
+    photometric: Annotated[float, typer.Option(
+        "--photometric", min=0.0, help="Weight of the photometric loss on the real batches "
+        "(0: sparse points only).")] = 0.0,
     gt_depth: Annotated[Path | None, typer.Option(
         "--gt-depth", help="Ground-truth depth folder of a single --project (PFM or 16-bit "
         "PNG); it is then sampled like a synthetic scene.")] = None,
@@ -96,6 +99,7 @@ def train_command(
         seed=seed, device=device, train_scenes=scenes, max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
         real_share=real_share if project and gt_depth is None else 0.0,
+        photometric=photometric,
         network=_network(coarse_spacing, level_norms),
     )
     if init is not None and not init.is_file():

@@ -6,6 +6,7 @@ checkpoint format plus optimizer and loop state, so ``--resume`` continues exact
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import logging
@@ -15,6 +16,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -40,6 +42,7 @@ from aacvp_cli.training.losses import (
     ground_truth_pyramid,
     multilevel_loss,
 )
+from aacvp_cli.training.photometric import photometric_loss, smoothness_loss
 
 log = logging.getLogger(__name__)
 VALIDATION_SEED = 1_000_000
@@ -78,6 +81,8 @@ class TrainConfig:
     device: str = "cpu"
     network: NetworkConfig = field(default_factory=NetworkConfig)
     real_share: float = 0.0  # share of batches drawn from the sparse real projects
+    photometric: float = 0.0  # weight of the photometric loss on real batches (0: off)
+    smoothness: float = 1e-3  # weight of edge-aware smoothness with the photometric loss
     loss_units: str = "planes"  # see training.losses
     gt_tolerance: float = GT_BLOCK_TOLERANCE  # coarse ground truth: 2x2 blocks within this
 
@@ -158,6 +163,9 @@ class Trainer:
         self.train_paths: list[Path] = []
         self.real_paths: list[Path] = []
         self._real_arrays: dict[Path, dict] = {}  # a few projects: kept decompressed
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prefetch")
+        self._pending: Future | None = None
+        self._next_rng_state: dict | None = None
         #: Iterations the ``--init`` weights had already been trained for (0 without).
         self.init_iterations = 0
         if resume and (Path(cfg.out_dir) / "last.pt").exists():
@@ -209,7 +217,9 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
             "iteration": self.iteration, "best": self.best, "best_key": BEST_KEY,
             "init_iterations": self.init_iterations,
-            "rng": self.rng.bit_generator.state,
+            # the state the next (not yet used) batch is drawn from, so resume is exact
+            "rng": self._next_rng_state if self._pending is not None
+            else self.rng.bit_generator.state,
             "train_config": json.loads(self.cfg.to_json()), "metrics": metrics or {},
         })
         return path
@@ -230,21 +240,50 @@ class Trainer:
             self._real_arrays[path] = load_scene_arrays(path)
         return self._real_arrays[path]
 
-    def step(self) -> dict:
-        """One iteration on a random batch; returns loss, per-level losses, lr, seconds."""
-        start = time.perf_counter()
+    def draw_batch(self) -> tuple[list[dict], bool]:
+        """The samples of one batch and whether they use the photometric loss (see ``step``).
+
+        Runs in the prefetch thread while the previous step computes; it is the only user of
+        ``self.rng`` then.
+        """
         samples = []
-        sample_cfg = SampleConfig(self.cfg.num_views, self.cfg.size)
         # The draw only happens with real projects, so synthetic-only runs keep their stream.
         real = bool(self.real_paths) and self.cfg.real_share > 0 and (
             self.rng.random() < self.cfg.real_share)
+        photometric = real and self.cfg.photometric > 0
+        # The photometric term needs each view's true brightness: no colour jitter then.
+        sample_cfg = SampleConfig(self.cfg.num_views, self.cfg.size,
+                                  colour_jitter=not photometric)
         while len(samples) < self.cfg.batch_size:
             try:
                 samples.append(make_sample(self._draw_scene(real), sample_cfg, self.rng))
             except ValueError as exc:  # a damaged cache file: skip it, keep training
                 log.warning("%s", exc)
+        return samples, photometric
+
+    def _prefetch(self) -> None:
+        """Start drawing the next batch in the background (its rng state kept for ``save``)."""
+        self._next_rng_state = copy.deepcopy(self.rng.bit_generator.state)
+        self._pending = self._pool.submit(self.draw_batch)
+
+    def step(self) -> dict:
+        """One iteration on a random batch; returns loss, per-level losses, lr, seconds.
+
+        The next batch is drawn (decompressed, cropped, jittered) in a thread while this one
+        computes, so sample preparation leaves the critical path.
+        """
+        start = time.perf_counter()
+        if self._pending is None:
+            self._prefetch()
+        samples, photometric = self._pending.result()
+        self._prefetch()
         batch = collate(samples, self.device)
-        _, _, loss, parts = run_batch(self.model, batch, self.cfg)
+        out, _, loss, parts = run_batch(self.model, batch, self.cfg)
+        if photometric:
+            photo, _ = photometric_loss(batch["images"], batch["K"], batch["cam_from_world"],
+                                        out["depths"][0])
+            loss = loss + self.cfg.photometric * photo + self.cfg.smoothness * smoothness_loss(
+                out["depths"][0], batch["images"][:, 0])
         self.optimizer.zero_grad(set_to_none=True)
         if not loss.requires_grad:  # no ground truth in any crop (sparse points all outside)
             log.info("no ground truth in the batch at iteration %d: skipped", self.iteration)

@@ -128,3 +128,24 @@ def test_init_from_a_legacy_checkpoint_copies_the_shared_norms(tmp_path):
     # the convolutions stay shared: one update moves both regularisers
     conv = trainer.model.regularizer.conv0[0].weight
     assert conv is trainer.model.residual_regularizer.conv0[0].weight
+
+
+def test_resume_draws_the_batch_that_was_prefetched_but_not_used(tmp_path):
+    """The next batch is drawn in a thread while a step computes; a checkpoint taken then
+    stores the rng state before that draw, so a resumed run trains on exactly that batch."""
+    from aacvp_cli.data.datasets import cache_scene
+
+    cfg = _config(tmp_path, 5)
+    for seed in range(2):
+        cache_scene(cfg.cache_dir, seed, 3, (32, 24))
+    trainer = Trainer(cfg)
+    trainer.refresh_scenes()
+    trainer.step()
+    trainer.step()  # batch 3 is being drawn now
+    trainer.save()
+    upcoming, _ = trainer._pending.result()
+    resumed = Trainer(cfg, resume=True)
+    resumed.refresh_scenes()
+    redrawn, _ = resumed.draw_batch()
+    for a, b in zip(upcoming, redrawn, strict=True):
+        assert torch.equal(a["images"], b["images"]) and torch.equal(a["depth"], b["depth"])

@@ -114,5 +114,9 @@ def test_training_steps_draw_real_batches_by_share(scene_and_project, tmp_path):
     info = trainer.step()
     assert np.isfinite(info["loss"]) and trainer.iteration == 1
     assert list(trainer._real_arrays) == trainer.real_paths  # the batch came from the project
+    photometric = Trainer(TrainConfig(**{**cfg.__dict__, "photometric": 1.0,
+                                         "out_dir": tmp_path / "photo"}))
+    photometric.refresh_scenes()
+    assert np.isfinite(photometric.step()["loss"])
     with pytest.raises(InputError, match="real-share"):
         TrainConfig(out_dir=tmp_path, cache_dir=cache, real_share=1.5)
