@@ -110,15 +110,18 @@ def test_sigterm_saves_the_last_checkpoint(tmp_path):
 def test_init_from_a_legacy_checkpoint_copies_the_shared_norms(tmp_path):
     """The paper-layout file (shared BatchNorm, linear planes) starts a level-norm run: every
     tensor carried over, the residual levels' BatchNorm a copy of the shared one."""
-    import torch
+    from aacvp_cli.config import LEGACY_NETWORK
 
-    from aacvp_cli.network.checkpoint import DEFAULT_WEIGHTS, load_model
-    from aacvp_cli.training.train import Trainer
-
-    legacy = load_model(DEFAULT_WEIGHTS)
+    torch.manual_seed(0)
+    path = tmp_path / "legacy.pt"
+    save_checkpoint(path, AACVPMVSNet(NetworkConfig(**LEGACY_NETWORK)))
+    payload = torch.load(path, weights_only=False)
+    for key in LEGACY_NETWORK:  # as written before session 6: the fields did not exist
+        payload["config"].pop(key)
+    torch.save(payload, path)
+    legacy = load_model(path)
     assert legacy.config.coarse_spacing == "depth" and not legacy.config.level_norms
-    trainer = Trainer(TrainConfig(out_dir=tmp_path, cache_dir=tmp_path,
-                                  init_weights=DEFAULT_WEIGHTS))
+    trainer = Trainer(TrainConfig(out_dir=tmp_path, cache_dir=tmp_path, init_weights=path))
     assert trainer.model.config.level_norms and trainer.model.config.coarse_spacing == "inverse"
     state = trainer.model.state_dict()
     for key, value in legacy.state_dict().items():
