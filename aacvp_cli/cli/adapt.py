@@ -9,7 +9,14 @@ import typer
 
 from aacvp_cli.cli.console import console, make_progress
 from aacvp_cli.cli.errors import handle_errors
-from aacvp_cli.cli.options import DeviceOpt, ImagesOpt, OutOpt, ThreadsOpt, WeightsOpt
+from aacvp_cli.cli.options import (
+    DeviceOpt,
+    ImagesOpt,
+    OutOpt,
+    PhotometricOpt,
+    ThreadsOpt,
+    WeightsOpt,
+)
 from aacvp_cli.cli.views import prepare_output
 
 ProjectArg = Annotated[Path, typer.Argument(help="COLMAP project (default: the current folder).")]
@@ -64,9 +71,7 @@ def adapt_command(
     held_out: Annotated[float, typer.Option(
         "--held-out", min=0.01, max=0.5,
         help="Share of the sparse points kept out of training, to validate on.")] = 0.1,
-    photometric: Annotated[float, typer.Option(
-        "--photometric", min=0.0, help="Weight of the photometric loss (0: sparse points "
-        "only).")] = 1.0,
+    photometric: PhotometricOpt = 1.0,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the held-out split.")] = 0,
     device: DeviceOpt = "auto",
     threads: ThreadsOpt = None,

@@ -37,6 +37,9 @@ DepthRangeOpt = Annotated[
     tuple[float, float] | None,
     typer.Option("--depth-range", help="Override the depth range of every reference: MIN MAX."),
 ]
+PhotometricOpt = Annotated[float, typer.Option(
+    "--photometric", min=0.0, help="Weight of the photometric loss (SSIM + L1 of the warped "
+    "sources, with edge-aware smoothness) on real images; 0: their sparse points only.")]
 NumSrcOpt = Annotated[int | None, typer.Option(
     "--num-src", help="Source views per reference (default 4, or the preset's).")]
 WeightsOpt = Annotated[

@@ -9,7 +9,7 @@ import typer
 
 from aacvp_cli.cli.console import console, make_progress
 from aacvp_cli.cli.errors import handle_errors
-from aacvp_cli.cli.options import DeviceOpt, ThreadsOpt
+from aacvp_cli.cli.options import DeviceOpt, PhotometricOpt, ThreadsOpt
 from aacvp_cli.errors import InputError
 
 
@@ -55,9 +55,7 @@ def train_command(
     real_share: Annotated[float, typer.Option(
         "--real-share", min=0.0, max=1.0,
         help="Share of batches drawn from the sparse --project projects.")] = 0.25,
-    photometric: Annotated[float, typer.Option(
-        "--photometric", min=0.0, help="Weight of the photometric loss on the real batches "
-        "(0: sparse points only).")] = 0.0,
+    photometric: PhotometricOpt = 0.0,
     gt_depth: Annotated[Path | None, typer.Option(
         "--gt-depth", help="Ground-truth depth folder of a single --project (PFM or 16-bit "
         "PNG); it is then sampled like a synthetic scene.")] = None,
