@@ -14,7 +14,11 @@ import typer
 from aacvp_cli.cli.console import console, make_progress, state
 from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import DeviceOpt, ImagesOpt, ProjectArg, RunOpt, ThreadsOpt
+from aacvp_cli.config import FusionConfig
 from aacvp_cli.errors import InputError
+
+#: The defaults of every fusion option (the CLI never restates them).
+FUSION = FusionConfig()
 
 log = logging.getLogger("aacvp_cli.cli.fuse")
 
@@ -67,24 +71,26 @@ def fuse_command(
     out: CloudOutOpt = None,
     run: RunOpt = None,
     images: ImagesOpt = None,
-    min_conf: MinConfOpt = 0.1,
-    min_texture: MinTextureOpt = 1.5,
-    max_color_diff: MaxColorDiffOpt = None,
-    max_image_error: MaxImageErrorOpt = None,
+    min_conf: MinConfOpt = FUSION.min_conf,
+    min_texture: MinTextureOpt = FUSION.min_texture,
+    max_color_diff: MaxColorDiffOpt = FUSION.max_color_diff,
+    max_image_error: MaxImageErrorOpt = FUSION.max_image_error,
     max_reproj: Annotated[float, typer.Option("--max-reproj", help="Largest round-trip "
-                          "reprojection error in pixels.")] = 1.0,
+                          "reprojection error in pixels.")] = FUSION.max_reproj,
     max_depth_diff: Annotated[float, typer.Option("--max-depth-diff", help="Largest relative "
-                              "depth difference of the round trip.")] = 0.01,
+                              "depth difference of the round trip.")] = FUSION.max_depth_diff,
     min_views: Annotated[int, typer.Option("--min-views", help="Agreeing neighbours a pixel "
-                         "needs (lowered, with a warning, for projects with fewer images).")] = 3,
-    num_neighbours: NeighboursOpt = 10,
+                         "needs (lowered, with a warning, for projects with fewer images).")
+                         ] = FUSION.min_views,
+    num_neighbours: NeighboursOpt = FUSION.num_neighbours,
     voxel: Annotated[float | None, typer.Option("--voxel", help="Voxel size (scene units) to "
-                     "downsample the cloud to.")] = None,
+                     "downsample the cloud to.")] = FUSION.voxel,
     mask_dir: MaskDirOpt = None,
     filtered_depth: Annotated[bool, typer.Option("--filtered-depth", help="Also write "
-                              "RUN/filtered/<name>.pfm (rejected pixels zeroed).")] = False,
+                              "RUN/filtered/<name>.pfm (rejected pixels zeroed).")
+                              ] = FUSION.filtered_depth,
     preview: Annotated[bool, typer.Option("--preview/--no-preview", help="Render "
-                       "RUN/preview/<cloud>.png from the first camera.")] = True,
+                       "RUN/preview/<cloud>.png from the first camera.")] = FUSION.preview,
     device: DeviceOpt = "auto",
     threads: ThreadsOpt = None,
 ) -> None:
@@ -92,8 +98,6 @@ def fuse_command(
 
     Per image it also writes RUN/masks/<name>.png (the pixels that are in the cloud).
     """
-    from aacvp_cli.config import FusionConfig
-
     config = FusionConfig(min_conf=min_conf, min_texture=min_texture,
                           max_color_diff=max_color_diff, max_image_error=max_image_error,
                           max_reproj=max_reproj,

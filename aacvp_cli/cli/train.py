@@ -11,6 +11,10 @@ from aacvp_cli.cli.console import console, make_progress
 from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import DeviceOpt, PhotometricOpt, ThreadsOpt
 from aacvp_cli.errors import InputError
+from aacvp_cli.training.config import TrainConfig
+
+#: The defaults of the training options (the CLI never restates them).
+TRAIN = TrainConfig(out_dir=Path("runs/train"), cache_dir=Path("cache/synthetic"))
 
 
 def _parse_size(text: str) -> tuple[int, int]:
@@ -29,21 +33,24 @@ def train_command(
         "runs/train"),
     cache: Annotated[Path, typer.Option("--cache", help="Synthetic scene cache folder.")] = Path(
         "cache/synthetic"),
-    iterations: Annotated[int, typer.Option("--iterations", min=1)] = 20000,
-    batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 4,
-    lr: Annotated[float, typer.Option("--lr", min=0.0)] = 1e-3,
+    iterations: Annotated[int, typer.Option("--iterations", min=1)] = TRAIN.iterations,
+    batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = TRAIN.batch_size,
+    lr: Annotated[float, typer.Option("--lr", min=0.0)] = TRAIN.lr,
     levels: Annotated[int, typer.Option("--levels", min=1, help="Pyramid levels above the finest.")
-                      ] = 1,
+                      ] = TRAIN.levels,
     views: Annotated[int, typer.Option("--views", min=2, help="Views per sample (ref + sources).")
-                     ] = 3,
-    size: Annotated[str, typer.Option("--size", help="Sample size WxH.")] = "160x128",
+                     ] = TRAIN.num_views,
+    size: Annotated[str, typer.Option("--size", help="Sample size WxH.")
+                    ] = "x".join(map(str, TRAIN.size)),
     scenes: Annotated[int, typer.Option("--scenes", min=0, help="Synthetic training scenes.")
-                      ] = 2000,
-    precision: Annotated[str, typer.Option("--precision", help="bf16 or fp32.")] = "bf16",
-    val_every: Annotated[int, typer.Option("--val-every", min=1)] = 250,
-    val_scenes: Annotated[int, typer.Option("--val-scenes", min=1)] = 16,
-    checkpoint_minutes: Annotated[float, typer.Option("--checkpoint-minutes", min=0.1)] = 5.0,
-    seed: Annotated[int, typer.Option("--seed")] = 0,
+                      ] = TRAIN.train_scenes,
+    precision: Annotated[str, typer.Option("--precision", help="auto (bf16 where the CPU or GPU "
+                         "runs it natively), bf16 or fp32.")] = TRAIN.precision,
+    val_every: Annotated[int, typer.Option("--val-every", min=1)] = TRAIN.val_every,
+    val_scenes: Annotated[int, typer.Option("--val-scenes", min=1)] = TRAIN.val_scenes,
+    checkpoint_minutes: Annotated[float, typer.Option("--checkpoint-minutes", min=0.1)
+                                  ] = TRAIN.checkpoint_minutes,
+    seed: Annotated[int, typer.Option("--seed")] = TRAIN.seed,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/last.pt.")] = False,
     init: Annotated[Path | None, typer.Option(
         "--init", help="Start from these weights (the shipped ones, say); new optimizer.")] = None,
@@ -84,8 +91,8 @@ def train_command(
     from aacvp_cli.training.curve import plot_curve
     from aacvp_cli.training.train import TrainConfig, train
 
-    if precision not in ("bf16", "fp32"):
-        raise InputError(f"--precision must be bf16 or fp32, not {precision!r}.")
+    if precision not in ("auto", "bf16", "fp32"):
+        raise InputError(f"--precision must be auto, bf16 or fp32, not {precision!r}.")
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if threads:

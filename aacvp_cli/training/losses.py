@@ -18,11 +18,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-LOSS_UNITS = ("planes", "relative", "range")
-#: Relative depth difference within a 2x2 block that still counts as one surface at the coarser
-#: level. 1 % dropped 45 % of coarse pixels of synthetic scenes (every slanted surface); real
-#: depth edges are larger than 5 % (94 % of coarse pixels survive it).
-GT_BLOCK_TOLERANCE = 0.05
+from aacvp_cli.training.config import GT_BLOCK_TOLERANCE, LOSS_UNITS
 
 
 def depth_pyramid(depth: torch.Tensor, levels: int,

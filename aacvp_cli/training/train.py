@@ -17,13 +17,12 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from aacvp_cli.config import DepthConfig, NetworkConfig
+from aacvp_cli.config import DepthConfig
 from aacvp_cli.data.datasets import (
     CachedSceneDataset,
     SampleConfig,
@@ -34,10 +33,10 @@ from aacvp_cli.data.datasets import (
 )
 from aacvp_cli.errors import AacvpError, InputError
 from aacvp_cli.network.checkpoint import model_from_payload, read_checkpoint, save_checkpoint
+from aacvp_cli.network.fast_inference import resolve_precision
 from aacvp_cli.network.model import AACVPMVSNet
+from aacvp_cli.training.config import TrainConfig
 from aacvp_cli.training.losses import (
-    GT_BLOCK_TOLERANCE,
-    LOSS_UNITS,
     depth_metrics,
     ground_truth_pyramid,
     multilevel_loss,
@@ -52,52 +51,6 @@ VALIDATION_SEED = 1_000_000
 BEST_KEY = "loss"
 #: Consecutive skipped (non-finite) steps after which training stops instead of spinning.
 MAX_SKIPPED_STEPS = 25
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything a run needs; written to ``<out>/train_config.json``."""
-
-    out_dir: Path
-    cache_dir: Path
-    iterations: int = 20000
-    batch_size: int = 4
-    lr: float = 1e-3
-    lr_milestones: tuple[float, ...] = (0.6, 0.85)  # fractions of ``iterations``
-    lr_gamma: float = 0.5
-    levels: int = 1
-    num_views: int = 3
-    size: tuple[int, int] = (160, 128)
-    scene_views: int = 8
-    precision: str = "bf16"
-    checkpoint_minutes: float = 5.0
-    val_every: int = 250
-    val_scenes: int = 16
-    train_scenes: int = 2000
-    max_minutes: float | None = None  # stop (and save) after this wall time
-    init_weights: Path | None = None  # start a new run from these weights (fresh optimizer)
-    keep_checkpoints: bool = False  # also keep every validated checkpoint as iter_NNNNNN.pt
-    seed: int = 0
-    device: str = "cpu"
-    network: NetworkConfig = field(default_factory=NetworkConfig)
-    real_share: float = 0.0  # share of batches drawn from the sparse real projects
-    photometric: float = 0.0  # weight of the photometric loss on real batches (0: off)
-    smoothness: float = 1e-3  # weight of edge-aware smoothness with the photometric loss
-    loss_units: str = "planes"  # see training.losses
-    gt_tolerance: float = GT_BLOCK_TOLERANCE  # coarse ground truth: 2x2 blocks within this
-
-    def __post_init__(self):
-        if not 0.0 <= self.real_share <= 1.0:
-            raise InputError(f"--real-share must be between 0 and 1, not {self.real_share}.")
-        if self.loss_units not in LOSS_UNITS:
-            raise InputError(f"loss units must be one of {', '.join(LOSS_UNITS)}, "
-                             f"not {self.loss_units!r}.")
-
-    def to_json(self) -> str:
-        data = asdict(self)
-        data["out_dir"], data["cache_dir"] = str(self.out_dir), str(self.cache_dir)
-        data["init_weights"] = str(self.init_weights) if self.init_weights else None
-        return json.dumps(data, indent=2)
 
 
 def real_cache(cache_dir: Path) -> Path:
@@ -153,7 +106,7 @@ class Trainer:
         self.cfg = cfg
         self.device = torch.device(cfg.device)
         self.model = AACVPMVSNet(cfg.network).to(self.device).train()
-        self.model.amp_dtype = torch.bfloat16 if cfg.precision == "bf16" else None
+        self.model.amp_dtype = resolve_precision(cfg.precision, self.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         milestones = [int(f * cfg.iterations) for f in cfg.lr_milestones]
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(

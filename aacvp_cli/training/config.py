@@ -1,0 +1,62 @@
+"""The configuration of a training run (light: no torch, so the CLI can read its defaults)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from aacvp_cli.config import NetworkConfig
+from aacvp_cli.errors import InputError
+
+LOSS_UNITS = ("planes", "relative", "range")
+#: Relative depth difference within a 2x2 block that still counts as one surface at the coarser
+#: level. 1 % dropped 45 % of coarse pixels of synthetic scenes (every slanted surface); real
+#: depth edges are larger than 5 % (94 % of coarse pixels survive it).
+GT_BLOCK_TOLERANCE = 0.05
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a run needs; written to ``<out>/train_config.json``."""
+
+    out_dir: Path
+    cache_dir: Path
+    iterations: int = 20000
+    batch_size: int = 4
+    lr: float = 1e-3
+    lr_milestones: tuple[float, ...] = (0.6, 0.85)  # fractions of ``iterations``
+    lr_gamma: float = 0.5
+    levels: int = 1
+    num_views: int = 3
+    size: tuple[int, int] = (160, 128)
+    scene_views: int = 8
+    precision: str = "auto"  # auto: bf16 where the device runs it natively
+    checkpoint_minutes: float = 5.0
+    val_every: int = 250
+    val_scenes: int = 16
+    train_scenes: int = 2000
+    max_minutes: float | None = None  # stop (and save) after this wall time
+    init_weights: Path | None = None  # start a new run from these weights (fresh optimizer)
+    keep_checkpoints: bool = False  # also keep every validated checkpoint as iter_NNNNNN.pt
+    seed: int = 0
+    device: str = "cpu"
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    real_share: float = 0.0  # share of batches drawn from the sparse real projects
+    photometric: float = 0.0  # weight of the photometric loss on real batches (0: off)
+    smoothness: float = 1e-3  # weight of edge-aware smoothness with the photometric loss
+    loss_units: str = "planes"  # see training.losses
+    gt_tolerance: float = GT_BLOCK_TOLERANCE  # coarse ground truth: 2x2 blocks within this
+
+    def __post_init__(self):
+        if not 0.0 <= self.real_share <= 1.0:
+            raise InputError(f"--real-share must be between 0 and 1, not {self.real_share}.")
+        if self.loss_units not in LOSS_UNITS:
+            raise InputError(f"loss units must be one of {', '.join(LOSS_UNITS)}, "
+                             f"not {self.loss_units!r}.")
+
+    def to_json(self) -> str:
+        data = asdict(self)
+        data["out_dir"], data["cache_dir"] = str(self.out_dir), str(self.cache_dir)
+        data["init_weights"] = str(self.init_weights) if self.init_weights else None
+        return json.dumps(data, indent=2)
