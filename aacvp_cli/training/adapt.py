@@ -43,7 +43,7 @@ from aacvp_cli.network.checkpoint import (
     save_checkpoint,
 )
 from aacvp_cli.network.fast_inference import resolve_precision
-from aacvp_cli.training.photometric import photometric_loss, smoothness_loss
+from aacvp_cli.training.photometric import self_supervised_loss
 from aacvp_cli.training.train import TrainConfig, collate, run_batch
 
 log = logging.getLogger(__name__)
@@ -186,18 +186,23 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
     model.train()
     _freeze_batchnorm(model)
     start, iteration, score = time.monotonic(), 0, before
+
+    def validate() -> float:
+        """Score the held-out points now, record it, keep the state when it is the best."""
+        nonlocal best_score, best_state
+        value = held_out_score(model, arrays, refs)
+        history.append({"iteration": iteration, "held_out_within_1pct": value})
+        if value > best_score:
+            best_score, best_state = value, copy.deepcopy(model.state_dict())
+        return value
+
     try:
         while time.monotonic() - start < 60 * cfg.minutes:
             batch = collate([make_sample(arrays, sample_cfg, rng)
                              for _ in range(cfg.batch_size)], cfg.device)
             out, _, loss, _ = run_batch(model, batch, train_cfg)
-            depth = out["depths"][0]
-            if cfg.photometric > 0:
-                photo, _ = photometric_loss(batch["images"], batch["K"],
-                                            batch["cam_from_world"], depth)
-                loss = loss + cfg.photometric * photo
-            if cfg.smoothness > 0:
-                loss = loss + cfg.smoothness * smoothness_loss(depth, batch["images"][:, 0])
+            loss = loss + self_supervised_loss(batch, out["depths"][0], cfg.photometric,
+                                               cfg.smoothness)
             optimizer.zero_grad(set_to_none=True)
             if loss.requires_grad and torch.isfinite(loss):
                 loss.backward()
@@ -207,19 +212,13 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
             info = {"iteration": iteration, "loss": float(loss.detach()), "score": score,
                     "before": before, "elapsed": time.monotonic() - start}
             if iteration % cfg.val_every == 0:
-                score = info["score"] = held_out_score(model, arrays, refs)
-                history.append({"iteration": iteration, "held_out_within_1pct": score})
-                if score > best_score:
-                    best_score, best_state = score, copy.deepcopy(model.state_dict())
+                score = info["score"] = validate()
             if on_step is not None:
                 on_step(info)
     except KeyboardInterrupt:
         log.warning("adapt interrupted at iteration %d: keeping the best state so far", iteration)
     if iteration % cfg.val_every:
-        score = held_out_score(model, arrays, refs)
-        history.append({"iteration": iteration, "held_out_within_1pct": score})
-        if score > best_score:
-            best_score, best_state = score, copy.deepcopy(model.state_dict())
+        validate()
     kept = best_score > before
     result = AdaptResult(
         project=str(Path(project).resolve()), weights=str(weights),

@@ -68,6 +68,23 @@ def photometric_loss(images: torch.Tensor, K: torch.Tensor, cam_from_world: torc
     return best[valid].mean(), valid
 
 
+def self_supervised_loss(batch: dict, depth: torch.Tensor, photometric: float,
+                         smoothness: float) -> torch.Tensor:
+    """``photometric * photometric_loss + smoothness * smoothness_loss`` of a training batch
+    (each term only when its weight is positive).
+
+    Shapes: batch as ``training.train.collate`` makes it (``images`` (B, V, 3, H, W), ``K``,
+    ``cam_from_world``); depth (B, H, W) of the reference at the image size.
+    """
+    total = depth.new_zeros(())
+    if photometric > 0:
+        photo, _ = photometric_loss(batch["images"], batch["K"], batch["cam_from_world"], depth)
+        total = total + photometric * photo
+    if smoothness > 0:
+        total = total + smoothness * smoothness_loss(depth, batch["images"][:, 0])
+    return total
+
+
 def smoothness_loss(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     """Edge-aware smoothness of the mean-normalised inverse depth.
 

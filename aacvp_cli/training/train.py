@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from aacvp_cli.config import DepthConfig
+from aacvp_cli.config import LEGACY_NETWORK, DepthConfig
 from aacvp_cli.data.datasets import (
     CachedSceneDataset,
     SampleConfig,
@@ -41,7 +42,7 @@ from aacvp_cli.training.losses import (
     ground_truth_pyramid,
     multilevel_loss,
 )
-from aacvp_cli.training.photometric import photometric_loss, smoothness_loss
+from aacvp_cli.training.photometric import self_supervised_loss
 
 log = logging.getLogger(__name__)
 VALIDATION_SEED = 1_000_000
@@ -135,11 +136,8 @@ class Trainer:
         """
         payload = read_checkpoint(path)
         model = model_from_payload(payload, path, self.cfg.network)
-        same_layers = {k: v for k, v in model.config.to_dict().items()
-                       if k not in ("coarse_spacing", "level_norms")}
-        wanted = {k: v for k, v in self.cfg.network.to_dict().items()
-                  if k not in ("coarse_spacing", "level_norms")}
-        if same_layers != wanted:
+        recipe = {key: getattr(self.cfg.network, key) for key in LEGACY_NETWORK}
+        if dataclasses.replace(model.config, **recipe) != self.cfg.network:
             raise InputError(f"--init {path} was trained with network {model.config.to_dict()}, "
                              "not the one this run trains; it cannot start this run.")
         state = model.state_dict()
@@ -233,10 +231,8 @@ class Trainer:
         batch = collate(samples, self.device)
         out, _, loss, parts = run_batch(self.model, batch, self.cfg)
         if photometric:
-            photo, _ = photometric_loss(batch["images"], batch["K"], batch["cam_from_world"],
-                                        out["depths"][0])
-            loss = loss + self.cfg.photometric * photo + self.cfg.smoothness * smoothness_loss(
-                out["depths"][0], batch["images"][:, 0])
+            loss = loss + self_supervised_loss(batch, out["depths"][0], self.cfg.photometric,
+                                               self.cfg.smoothness)
         self.optimizer.zero_grad(set_to_none=True)
         if not loss.requires_grad:  # no ground truth in any crop (sparse points all outside)
             log.info("no ground truth in the batch at iteration %d: skipped", self.iteration)
