@@ -22,6 +22,7 @@ log = logging.getLogger("aacvp_cli.cli.synth")
 MIN_SIDE, MAX_SIDE = 16, 8192
 IMAGE_FORMATS = ("png", "jpg")
 DEPTH_FORMATS = ("pfm", "png16")
+FAMILIES = ("clutter", "object")  # data.synthetic.FAMILIES, without importing open3d
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -87,6 +88,10 @@ def register(app: typer.Typer) -> None:
             str,
             typer.Option("--depth-format", help="pfm (float32) or png16 (16-bit PNG + scale)."),
         ] = "pfm",
+        family: Annotated[
+            str, typer.Option("--family", help="clutter (a room full of objects, wide lenses) "
+                              "or object (one object on black, long lenses on a ring).")
+        ] = "clutter",
     ) -> None:
         """Generate synthetic scenes with exact depth: images/, sparse/0/, gt_depth/ each.
 
@@ -95,8 +100,10 @@ def register(app: typer.Typer) -> None:
         width, height = parse_size(size)
         _check(scenes, views, supersample, jobs)
         _check_formats(image_format, depth_format)
+        if family not in FAMILIES:
+            raise InputError(f"--family must be clutter or object (got '{family}').")
         root = _prepare(out)
-        settings = (views, (width, height), supersample, image_format, depth_format)
+        settings = (views, (width, height), supersample, image_format, depth_format, family)
         args = _pending(root, scenes, seed, settings)
         with make_progress() as progress:
             task = progress.add_task("synth", total=len(args), status="")

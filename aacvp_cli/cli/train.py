@@ -44,6 +44,10 @@ def train_command(
                     ] = "x".join(map(str, TRAIN.size)),
     scenes: Annotated[int, typer.Option("--scenes", min=0, help="Synthetic training scenes.")
                       ] = TRAIN.train_scenes,
+    object_scenes: Annotated[int, typer.Option(
+        "--object-scenes", min=0, help="Single-object scenes (one object on black, long lenses "
+        "on a ring, half of them nearly texture-less) added to the synthetic ones.")
+    ] = TRAIN.object_scenes,
     precision: Annotated[str, typer.Option("--precision", help="auto (bf16 where the CPU or GPU "
                          "runs it natively), bf16 or fp32.")] = TRAIN.precision,
     val_every: Annotated[int, typer.Option("--val-every", min=1)] = TRAIN.val_every,
@@ -101,7 +105,8 @@ def train_command(
         out_dir=out, cache_dir=cache, iterations=iterations, batch_size=batch_size, lr=lr,
         levels=levels, num_views=views, size=_parse_size(size), precision=precision,
         checkpoint_minutes=checkpoint_minutes, val_every=val_every, val_scenes=val_scenes,
-        seed=seed, device=device, train_scenes=scenes, max_minutes=max_minutes,
+        seed=seed, device=device, train_scenes=scenes, object_scenes=object_scenes,
+        max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,

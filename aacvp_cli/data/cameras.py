@@ -12,14 +12,19 @@ import numpy as np
 FOV_RANGE = (40.0, 75.0)
 #: Angular step between neighbouring cameras as seen from the target, degrees.
 STEP_RANGE = (3.5, 11.0)
+#: Object captures (turntables, rings of a gantry): long lenses and wider steps.
+OBJECT_FOV_RANGE = (8.0, 30.0)
+OBJECT_STEP_RANGE = (7.0, 25.0)
 
 
-def random_intrinsics(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
-    """(3, 3) K with a horizontal fov in ``FOV_RANGE`` and a slightly off-centre principal point.
+def random_intrinsics(rng: np.random.Generator, width: int, height: int,
+                      fov_range: tuple[float, float] = FOV_RANGE) -> np.ndarray:
+    """(3, 3) K with a horizontal fov in ``fov_range`` (degrees) and a slightly off-centre
+    principal point.
 
     Convention: COLMAP pixel centres at ``u + 0.5``; the image centre is ``(W / 2, H / 2)``.
     """
-    fov = np.deg2rad(rng.uniform(*FOV_RANGE))
+    fov = np.deg2rad(rng.uniform(*fov_range))
     fx = 0.5 * width / np.tan(0.5 * fov)
     fy = fx * rng.uniform(0.99, 1.01)
     cx = 0.5 * width + rng.uniform(-0.02, 0.02) * width
@@ -81,6 +86,33 @@ def random_rig(rng: np.random.Generator, num_views: int) -> tuple[np.ndarray, np
     for centre in centres:
         aim = target + rng.normal(0.0, 0.08, 3)
         poses.append(look_at(centre, aim, roll=np.deg2rad(rng.normal(0.0, 3.0))))
+    return np.stack(poses), target
+
+
+def ring_rig(rng: np.random.Generator, num_views: int, tan_half: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Cameras on an arc of a ring about 1 unit from a target at the origin, as a turntable or
+    a gantry captures one object: ``OBJECT_STEP_RANGE`` apart, 5-45 degrees above the target.
+
+    ``tan_half``: tangent of half the smaller field of view, which sizes the aim jitter. One rig
+    in ten is upside down (roll of 180 degrees), as some gantry captures are.
+    Returns ``(cam_from_world (V, 4, 4), target (3,))``; neighbouring views are adjacent.
+    """
+    target = np.zeros(3)
+    step = np.deg2rad(rng.uniform(*OBJECT_STEP_RANGE))
+    elevation = np.deg2rad(rng.uniform(5.0, 45.0))
+    azimuth = (np.arange(num_views) - 0.5 * (num_views - 1)) * step
+    azimuth = azimuth + rng.normal(0.0, 0.1 * step, num_views)
+    elevations = elevation + rng.normal(0.0, 0.1 * step, num_views)
+    radius = rng.uniform(0.97, 1.03, num_views)
+    offsets = np.stack([np.sin(azimuth) * np.cos(elevations),
+                        -np.cos(azimuth) * np.cos(elevations), np.sin(elevations)], axis=1)
+    upside_down = np.pi if rng.random() < 0.1 else 0.0
+    poses = []
+    for centre in target + radius[:, None] * offsets:
+        aim = target + rng.normal(0.0, 0.05 * tan_half, 3)
+        roll = upside_down + np.deg2rad(rng.normal(0.0, 2.0))
+        poses.append(look_at(centre, aim, roll=roll))
     return np.stack(poses), target
 
 

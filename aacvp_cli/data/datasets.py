@@ -25,18 +25,22 @@ from aacvp_cli.scene.ranges import depth_range_from_depths
 from aacvp_cli.scene.views import score_matrix, select_from_scores
 
 
-def scene_path(cache: Path, seed: int) -> Path:
-    return Path(cache) / f"scene_{seed:06d}.npz"
+def scene_path(cache: Path, seed: int, family: str = "clutter") -> Path:
+    """``scene_SEED.npz`` for the clutter family (the original cache), ``object_SEED.npz`` for
+    single objects: both are listed by ``list_cached``, so their counts set the mix."""
+    prefix = "scene" if family == "clutter" else family
+    return Path(cache) / f"{prefix}_{seed:06d}.npz"
 
 
-def cache_scene(cache: Path, seed: int, num_views: int, size: tuple[int, int]) -> Path:
+def cache_scene(cache: Path, seed: int, num_views: int, size: tuple[int, int],
+                family: str = "clutter") -> Path:
     """Generate scene ``seed`` into the cache (skipped when present), with its view scores."""
     from aacvp_cli.data.synthetic import generate_scene
 
-    path = scene_path(cache, seed)
+    path = scene_path(cache, seed, family)
     if path.exists():
         return path
-    scene = generate_scene(seed, num_views, size)
+    scene = generate_scene(seed, num_views, size, family=family)
     centers = np.stack([-(t[:3, :3].T @ t[:3, 3]) for t in scene.cam_from_world])
     scores, shared = score_matrix(scene.points, scene.tracks, centers)
     lengths = np.array([len(t) for t in scene.tracks], np.int64)
@@ -60,6 +64,11 @@ def cache_scene(cache: Path, seed: int, num_views: int, size: tuple[int, int]) -
 def list_cached(cache: Path) -> list[Path]:
     """Complete scene files of the cache (synthetic and converted projects), sorted."""
     return sorted(Path(cache).glob("*.npz"))
+
+
+def missing_seeds(cache: Path, seeds: range, family: str = "clutter") -> list[int]:
+    """The seeds of ``seeds`` whose scene of ``family`` is not in the cache yet."""
+    return [seed for seed in seeds if not scene_path(cache, seed, family).exists()]
 
 
 @dataclass(frozen=True)

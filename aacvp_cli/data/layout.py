@@ -223,3 +223,100 @@ def _key_light(rng, centres: np.ndarray, target: np.ndarray) -> np.ndarray:
     position = rng.uniform(low, high)
     position[2] = centres[:, 2].max() + rng.uniform(0.05, 0.3)
     return position
+
+
+#: Shapes of the parts of a single captured object (``blob``: a sphere displaced by waves).
+PART_KINDS = ("blob", "sphere", "box", "cylinder", "torus", "extrusion")
+PART_WEIGHTS = (0.35, 0.15, 0.15, 0.15, 0.08, 0.12)
+
+
+def _blob(rng: np.random.Generator):
+    """A unit sphere mesh displaced radially by a few smooth random waves (a statue-like lump)."""
+    vertices, triangles = meshes.sphere(64, 32)
+    bumps = np.zeros(len(vertices))
+    for _ in range(int(rng.integers(3, 9))):
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        frequency = rng.uniform(1.0, 4.0)
+        bumps += rng.uniform(0.03, 0.15) * np.sin(
+            frequency * np.pi * vertices @ direction + rng.uniform(0, 2 * np.pi))
+    return vertices * (1.0 + bumps)[:, None], triangles
+
+
+def _object_parts(rng: np.random.Generator, radius: float, material_of) -> list[tuple]:
+    """One compound object of about ``radius`` around the origin: a body and 1-7 smaller parts
+    overlapping it (limbs, handles, columns), each with ``material_of(size)``."""
+    parts = []
+    for index in range(1 + int(rng.integers(1, 8))):
+        kind = PART_KINDS[rng.choice(len(PART_KINDS), p=PART_WEIGHTS)]
+        size = radius * (rng.uniform(1.5, 2.1) if index == 0 else rng.uniform(0.4, 1.0))
+        if kind == "blob":
+            (vertices, triangles) = _blob(rng)
+            scale = 0.5 * size * np.exp(rng.uniform(-0.4, 0.4, 3))
+        else:
+            (vertices, triangles), scale = _shape(rng, kind, size)
+        rotation = random_rotation(rng)
+        origin = np.zeros(3) if index == 0 else rng.normal(0.0, 0.35 * radius, 3)
+        world = (vertices * scale) @ rotation.T + origin
+        parts.append((world, triangles, SceneObject(rotation, origin, material_of(size))))
+    return parts
+
+
+def _plaster(rng: np.random.Generator) -> dict:
+    """A nearly texture-less material: one light colour with a faint grain (plaster, paint)."""
+    material = random_material(rng, 0.1)
+    material["kind"] = "flat"
+    material["colours"][0] = np.clip(0.55 + 0.4 * rng.random() + rng.normal(0, 0.04, 3), 0, 1)
+    material["detail"] = float(rng.uniform(0.0, 0.06))
+    return material
+
+
+def build_object_world(rng, cam_from_world, K, size: tuple[int, int], target) -> World:
+    """One compound object at ``target`` filling about half to all of each view, on a black
+    background (rays that miss have no depth) or, one time in three, standing on a textured
+    floor. Half of the objects are nearly texture-less, like a plaster cast.
+
+    ``cam_from_world`` (V, 4, 4), ``K`` (3, 3), ``size`` = (W, H), ``target`` (3,).
+    """
+    width, height = size
+    centres = camera_centres(cam_from_world)
+    distance = float(np.linalg.norm(centres - target, axis=1).min())
+    half_view = distance * min(0.5 * width / K[0, 0], 0.5 * height / K[1, 1])
+    radius = half_view * rng.uniform(0.55, 0.95)
+    if rng.random() < 0.5:
+        plaster = _plaster(rng)
+        parts = _object_parts(rng, radius, lambda _size: plaster)
+    else:
+        parts = _object_parts(rng, radius, lambda part: random_material(rng, part))
+    parts = [(v + target, t, SceneObject(o.rotation, o.origin + target, o.material))
+             for v, t, o in parts]
+    if rng.random() < 1.0 / 3.0:
+        bottom = min(float(v[:, 2].min()) for v, _, _ in parts)
+        extent = 8.0 * radius
+        corners = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float) * extent
+        corners += [target[0], target[1], bottom]
+        vertices, triangles = meshes.quad(corners)
+        material = random_material(rng, extent)
+        parts.append((vertices, triangles, SceneObject(np.eye(3), vertices[0], material)))
+    vertices, triangles = meshes.merge([(v, t) for v, t, _ in parts])
+    normals = np.concatenate([meshes.vertex_normals(v, t) for v, t, _ in parts])
+    triangle_object = np.concatenate([np.full(len(t), k) for k, (_, t, _) in enumerate(parts)])
+    light = rng.normal(size=3)
+    light[2] = abs(light[2]) + 0.5
+    ambient = float(rng.uniform(0.05, 0.3))
+    towards_key = rng.normal(size=3)
+    towards_key[2] = abs(towards_key[2]) + 0.3
+    key_position = target + towards_key / np.linalg.norm(towards_key) * rng.uniform(1.0, 2.0)
+    return World(
+        vertices=vertices.astype(np.float32),
+        triangles=triangles.astype(np.uint32),
+        normals=normals.astype(np.float32),
+        triangle_object=triangle_object.astype(np.int32),
+        objects=[obj for _, _, obj in parts],
+        bank=TextureBank(rng),
+        light=(light / np.linalg.norm(light)).astype(np.float32),
+        ambient=ambient,
+        key_position=key_position.astype(np.float32),
+        key=float(rng.uniform(0.3, 0.7)) * (1.0 - ambient),
+        shadows=bool(rng.random() < 0.7),
+    )

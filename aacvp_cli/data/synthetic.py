@@ -16,10 +16,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from aacvp_cli.data.cameras import random_intrinsics, random_rig
+from aacvp_cli.data.cameras import OBJECT_FOV_RANGE, random_intrinsics, random_rig, ring_rig
 from aacvp_cli.data.colmap_writer import write_sparse_model
 from aacvp_cli.data.gt_depth import write_gt_depths
-from aacvp_cli.data.layout import build_world
+from aacvp_cli.data.layout import build_object_world, build_world
 from aacvp_cli.data.render import Renderer, expose
 from aacvp_cli.data.sparse import sample_points
 from aacvp_cli.io.atomic import atomic_write_bytes, atomic_write_text
@@ -27,6 +27,9 @@ from aacvp_cli.io.atomic import atomic_write_bytes, atomic_write_text
 #: Camera-to-target distance in metres is drawn log-uniformly from this range.
 METRES_PER_UNIT = (0.8, 12.0)
 GENERATOR_VERSION = 1
+#: ``clutter``: a room or backdrop full of objects, wide-angle cameras; ``object``: one
+#: compound object on a black background (or a floor), long lenses on a ring around it.
+FAMILIES = ("clutter", "object")
 
 
 @dataclass
@@ -53,21 +56,30 @@ def generate_scene(
     num_views: int = 8,
     size: tuple[int, int] = (160, 128),
     supersample: int = 2,
+    family: str = "clutter",
 ) -> SyntheticScene:
     """A random scene, identical for the same arguments. ``size`` is ``(width, height)``.
 
-    Geometry, cameras (fov, poses) and scale depend only on ``seed`` and ``num_views``, so the
-    same seed gives the same scene at any image size.
+    Geometry, cameras (fov, poses) and scale depend only on ``seed``, ``num_views`` and
+    ``family`` (see ``FAMILIES``), so the same seed gives the same scene at any image size.
     Convention: COLMAP pixel centres; depth is z-depth sampled at the pixel centres.
     """
     size = (int(size[0]), int(size[1]))
     if min(size) < 8 or num_views < 2 or supersample < 1:
         raise ValueError("need width, height >= 8, num_views >= 2 and supersample >= 1")
+    if family not in FAMILIES:
+        raise ValueError(f"family must be one of {', '.join(FAMILIES)}, not {family!r}")
     streams = np.random.SeedSequence(seed).spawn(3)
     geometry, sensor, sparse = (np.random.default_rng(stream) for stream in streams)
-    K = random_intrinsics(geometry, *size)
-    cam_from_world, target = random_rig(geometry, num_views)
-    world = build_world(geometry, cam_from_world, K, size, target)
+    if family == "object":
+        K = random_intrinsics(geometry, *size, fov_range=OBJECT_FOV_RANGE)
+        tan_half = min(0.5 * size[0] / K[0, 0], 0.5 * size[1] / K[1, 1])
+        cam_from_world, target = ring_rig(geometry, num_views, tan_half)
+        world = build_object_world(geometry, cam_from_world, K, size, target)
+    else:
+        K = random_intrinsics(geometry, *size)
+        cam_from_world, target = random_rig(geometry, num_views)
+        world = build_world(geometry, cam_from_world, K, size, target)
     scale = float(np.exp(geometry.uniform(*np.log(METRES_PER_UNIT))))
     renderer = Renderer(world)
     images, depths = _render_views(renderer, K, cam_from_world, size, supersample, sensor)
@@ -92,6 +104,7 @@ def generate_scene(
             "seed": int(seed),
             "metres_per_unit": scale,
             "generator": GENERATOR_VERSION,
+            "family": family,
             "supersample": int(supersample),
         },
     )
@@ -194,12 +207,14 @@ def make_project(
     supersample: int = 2,
     image_format: str = "png",
     depth_format: str = "pfm",
+    family: str = "clutter",
 ) -> Path:
     """Generate one scene and write it as a COLMAP project (``synth.json`` is written last).
 
     ``image_format`` is ``png`` or ``jpg`` (quality 95); ``depth_format`` ``pfm`` or ``png16``.
     """
-    scene = generate_scene(seed, num_views=num_views, size=size, supersample=supersample)
+    scene = generate_scene(seed, num_views=num_views, size=size, supersample=supersample,
+                           family=family)
     if image_format != "png":
         scene = replace(scene, names=[f"{Path(n).stem}.{image_format}" for n in scene.names])
     return write_colmap_project(scene, out_dir, depth_format=depth_format)

@@ -31,6 +31,7 @@ from aacvp_cli.data.datasets import (
     list_cached,
     load_scene_arrays,
     make_sample,
+    missing_seeds,
 )
 from aacvp_cli.errors import AacvpError, InputError
 from aacvp_cli.network.checkpoint import model_from_payload, read_checkpoint, save_checkpoint
@@ -267,20 +268,31 @@ def append_csv(path: Path, row: dict) -> None:
         writer.writerow(row)
 
 
-def fill_cache(cache: Path, seeds: range, views: int, size: tuple[int, int]) -> None:
+def fill_cache(cache: Path, seeds: range | list[int], views: int, size: tuple[int, int],
+               family: str = "clutter") -> None:
     """Generate every missing scene of ``seeds`` (run in a background process)."""
     torch.set_num_threads(1)
     for seed in seeds:
-        cache_scene(cache, seed, views, size)
+        cache_scene(cache, seed, views, size, family)
+
+
+def _fill_families(cache: Path, todo: list[tuple[str, list[int]]], views: int,
+                   size: tuple[int, int]) -> None:
+    for family, seeds in todo:
+        fill_cache(cache, seeds, views, size, family)
 
 
 def start_generator(cfg: TrainConfig) -> mp.Process | None:
     """Start filling the training cache in the background when scenes are missing."""
-    if len(list_cached(cfg.cache_dir)) >= cfg.train_scenes:
+    wanted = (("clutter", cfg.train_scenes), ("object", cfg.object_scenes))
+    todo = [(family, missing_seeds(cfg.cache_dir, range(count), family))
+            for family, count in wanted]
+    todo = [(family, seeds) for family, seeds in todo if seeds]
+    if not todo:
         return None
     process = mp.get_context("spawn").Process(
-        target=fill_cache, daemon=True,
-        args=(Path(cfg.cache_dir), range(cfg.train_scenes), cfg.scene_views, cfg.size))
+        target=_fill_families, daemon=True,
+        args=(Path(cfg.cache_dir), todo, cfg.scene_views, cfg.size))
     process.start()
     return process
 

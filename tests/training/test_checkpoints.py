@@ -152,3 +152,18 @@ def test_resume_draws_the_batch_that_was_prefetched_but_not_used(tmp_path):
     redrawn, _ = resumed.draw_batch()
     for a, b in zip(upcoming, redrawn, strict=True):
         assert torch.equal(a["images"], b["images"]) and torch.equal(a["depth"], b["depth"])
+
+
+def test_generator_fills_both_families_of_scenes(tmp_path):
+    """--object-scenes adds single-object scenes to the same cache as the clutter scenes."""
+    import dataclasses
+
+    from aacvp_cli.training.train import start_generator
+
+    cfg = dataclasses.replace(_config(tmp_path, 1), train_scenes=1, object_scenes=2)
+    process = start_generator(cfg)
+    assert process is not None
+    process.join(timeout=120)
+    names = sorted(p.name for p in cfg.cache_dir.glob("*.npz"))
+    assert names == ["object_000000.npz", "object_000001.npz", "scene_000000.npz"]
+    assert start_generator(cfg) is None, "nothing left to generate"
