@@ -46,6 +46,18 @@ class FusedMarks:
         return sum(bits.nbytes for bits, _ in self._bits.values())
 
 
+def voxel_groups(xyz: np.ndarray, voxel: float) -> tuple[np.ndarray, int]:
+    """``(group of each point (N,), number of groups)``: the occupied voxels of side ``voxel``
+    in sorted voxel order (the order of :func:`voxel_downsample`'s points)."""
+    if voxel <= 0:
+        raise ValueError("voxel must be positive")
+    keys = np.floor(np.asarray(xyz, np.float64) / voxel).astype(np.int64)
+    if len(keys) == 0:
+        return np.zeros(0, np.int64), 0
+    unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+    return inverse.ravel(), len(unique)
+
+
 def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:
     """One point per occupied voxel of side ``voxel``: mean position and colour, mean normal.
 
@@ -55,9 +67,8 @@ def voxel_downsample(cloud: PointCloud, voxel: float) -> PointCloud:
         raise ValueError("voxel must be positive")
     if len(cloud) == 0:
         return cloud
-    keys = np.floor(cloud.xyz.astype(np.float64) / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
+    inverse, _ = voxel_groups(cloud.xyz, voxel)
+    counts = np.bincount(inverse)
 
     def mean(values: np.ndarray) -> np.ndarray:
         columns = [np.bincount(inverse, weights=values[:, i].astype(np.float64))

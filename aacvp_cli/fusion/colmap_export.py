@@ -10,6 +10,8 @@ Layout, as ``colmap image_undistorter`` + ``patch_match_stereo`` leave it, so th
     stereo/normal_maps/<name>.geometric.bin     local-plane normals, camera frame
     stereo/patch-match.cfg                      each image and its fusion neighbours
     stereo/fusion.cfg                           the images to fuse
+    fused.ply, fused.ply.vis                    the run's cloud (when fused) and, per point,
+                                                the exported images that fused it
 
 Sparse points keep their tracks; their 2D observations are their projections into the grid
 (reprojection error 0) and their colour is grey.
@@ -43,6 +45,7 @@ from aacvp_cli.io.colmap_dense import write_depth_map, write_normal_map
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.mvsnet import mvsnet_intrinsics
 from aacvp_cli.io.views_json import read_views_json
+from aacvp_cli.io.vis import pad_rows, read_vis, vis_path, write_vis
 from aacvp_cli.scene.model import Scene
 
 log = logging.getLogger(__name__)
@@ -138,6 +141,26 @@ def _configs(inputs: list[ViewInput], neighbours: dict[int, list[int]], stereo: 
     atomic_write_text(stereo / "fusion.cfg", "\n".join(v.name for v in inputs) + "\n")
 
 
+def _copy_cloud(cloud: Path, inputs: list[ViewInput], target: Path) -> None:
+    """Copy the run's cloud to ``target`` with its ``.vis``, the image indices rewritten to
+    positions among the exported images (``inputs`` order, as ``sparse/`` holds them), where
+    ``colmap delaunay_mesher`` and OpenMVS look for them. Nothing when the run has no cloud."""
+    source_vis = vis_path(cloud)
+    if not cloud.is_file():
+        return
+    with open(cloud, "rb") as source, atomic_open(target, "wb") as handle:
+        shutil.copyfileobj(source, handle, 1 << 22)
+    if not source_vis.is_file():
+        log.warning("%s has no visibility file %s; fuse again to write one.", cloud,
+                    source_vis.name)
+        return
+    visibility = pad_rows(read_vis(source_vis))
+    position = np.full(max([v.index for v in inputs] + [int(visibility.max(initial=0))]) + 1,
+                       -1, np.int64)
+    position[[view.index for view in inputs]] = np.arange(len(inputs))
+    write_vis(vis_path(target), np.where(visibility >= 0, position[visibility], -1))
+
+
 def export_colmap_workspace(
     scene: Scene, run_dir: Path, out_dir: Path, min_conf: float = 0.1, num_neighbours: int = 10,
     mask_dir: Path | None = None, refs: list[str] | None = None, sfm_pixels: bool = False,
@@ -171,5 +194,6 @@ def export_colmap_workspace(
             on_image(view.name)
     write_sparse(scene, inputs, out_dir / "sparse", sfm_pixels)
     _configs(inputs, neighbours, stereo)
+    _copy_cloud(layout.cloud, inputs, out_dir / "fused.ply")
     log.info("Exported %d depth maps as a COLMAP workspace to %s.", len(inputs), out_dir)
     return out_dir

@@ -64,6 +64,8 @@ class FusedPoints:
         marks: ``(view index, bool mask)`` of neighbour pixels fused into these points, over
             the neighbour's :func:`pad_depth` grid (its border pixel 0 may be set: it is
             never a seed).
+        visibility: (M, 1 + K) int32 view indices of the images that fused each point: the
+            reference first, then each agreeing neighbour (-1 where one did not agree).
         seeds: seeds checked; max_agree: most neighbours that agreed with one seed.
         err2, rel: (S, K) squared reprojection errors and relative depth differences of a
             subsample of seeds against each neighbour (inf: no depth there).
@@ -74,6 +76,7 @@ class FusedPoints:
     colors: np.ndarray
     kept: torch.Tensor
     marks: list[tuple[int, torch.Tensor]] = field(default_factory=list)
+    visibility: np.ndarray = field(default_factory=lambda: np.zeros((0, 1), np.int32))
     seeds: int = 0
     max_agree: int = 0
     err2: np.ndarray | None = None
@@ -81,7 +84,8 @@ class FusedPoints:
 
 
 def _check_chunk(ref: LoadedView, neighbours, geometries, seeds, thresholds: Thresholds):
-    """``(kept seeds, camera points, colours, marks, max agreeing, error sample)`` of a chunk.
+    """``(kept seeds, camera points, colours, marks, visibility, max agreeing, error sample)``
+    of a chunk (visibility: see :class:`FusedPoints`).
 
     ``seeds`` are indices into the reference's padded grid (stride ``W + 2``).
     """
@@ -120,8 +124,10 @@ def _check_chunk(ref: LoadedView, neighbours, geometries, seeds, thresholds: Thr
     chosen = seeds.index_select(0, kept)
     color_sum = ref.packed.index_select(0, chosen)
     marks = []
+    seen_by = [torch.full((len(kept),), ref.view.index, dtype=torch.int32, device=d0.device)]
     for neighbour, padded, consistent in trips:
         agree = consistent.index_select(0, kept)
+        seen_by.append(torch.where(agree, neighbour.view.index, -1).to(torch.int32))
         # Disagreeing entries point at padded pixel 0, a border pixel that is never a seed:
         # marking it is harmless and saves a compaction.
         landed = torch.where(agree, padded.index_select(0, kept), 0)
@@ -134,7 +140,8 @@ def _check_chunk(ref: LoadedView, neighbours, geometries, seeds, thresholds: Thr
     colors = unpack_sums(color_sum).to(d0.dtype).div_(total[:, None]).round_().clamp_(0, 255)
     sample = (torch.stack(err2, 1), torch.stack(rel, 1)) if err2 else None
     agree_max = int(count.max()) if len(count) else 0
-    return chosen, cam_points, colors.to(torch.uint8), marks, agree_max, sample
+    visibility = torch.stack(seen_by, dim=1)
+    return chosen, cam_points, colors.to(torch.uint8), marks, visibility, agree_max, sample
 
 
 def fuse_reference(
@@ -155,10 +162,10 @@ def fuse_reference(
     parts, max_agree, samples = [], 0, []
     marks = {n.view.index: torch.zeros_like(n.padded, dtype=torch.bool) for n in neighbours}
     for start in range(0, len(seeds), CHUNK_PIXELS):
-        chosen, cam_points, colors, chunk_marks, agree, sample = _check_chunk(
+        chosen, cam_points, colors, chunk_marks, seen_by, agree, sample = _check_chunk(
             ref, neighbours, geometries, seeds[start : start + CHUNK_PIXELS], thresholds)
         kept[chosen] = True
-        parts.append((chosen, cam_points, colors))
+        parts.append((chosen, cam_points, colors, seen_by))
         max_agree = max(max_agree, agree)
         for index, pixels in chunk_marks:
             marks[index][pixels] = True
@@ -174,6 +181,8 @@ def _finish(ref, parts, kept, marks, seeds, max_agree, samples) -> FusedPoints:
     index = torch.cat([p[0] for p in parts]) if parts else torch.zeros(0, dtype=torch.long)
     cam = torch.cat([p[1] for p in parts]).cpu().numpy() if parts else np.zeros((0, 3))
     colors = torch.cat([p[2] for p in parts]).cpu().numpy() if parts else np.zeros((0, 3))
+    visibility = (torch.cat([p[3] for p in parts]).cpu().numpy() if parts
+                  else np.zeros((0, 1), np.int32))
     rot, trans = view.cam_from_world[:3, :3], view.cam_from_world[:3, 3]
     xyz = ((cam.astype(np.float64) - trans) @ rot).astype(np.float32)
     normals = np.zeros((len(index), 3), np.float32)
@@ -187,6 +196,6 @@ def _finish(ref, parts, kept, marks, seeds, max_agree, samples) -> FusedPoints:
     return FusedPoints(
         xyz=xyz, normals=normals, colors=colors.astype(np.uint8),
         kept=unpad(kept, view.width, view.height),
-        marks=list(marks.items()),
+        marks=list(marks.items()), visibility=visibility,
         seeds=seeds, max_agree=max_agree, err2=err2, rel=rel,
     )

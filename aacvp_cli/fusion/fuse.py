@@ -26,7 +26,7 @@ import numpy as np
 
 from aacvp_cli.config import FusionConfig
 from aacvp_cli.errors import InputError
-from aacvp_cli.fusion.cloud import BoundingBox, FusedMarks, voxel_downsample
+from aacvp_cli.fusion.cloud import BoundingBox, FusedMarks, voxel_downsample, voxel_groups
 from aacvp_cli.fusion.diagnose import FusionStats, empty_message
 from aacvp_cli.fusion.engine import Thresholds, fuse_reference
 from aacvp_cli.fusion.inputs import (
@@ -42,6 +42,14 @@ from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import write_pfm
 from aacvp_cli.io.ply import PlyWriter, read_ply, write_ply
 from aacvp_cli.io.views_json import read_views_json
+from aacvp_cli.io.vis import (
+    VisWriter,
+    merge_visibility,
+    pad_rows,
+    read_vis,
+    vis_path,
+    write_vis,
+)
 
 log = logging.getLogger(__name__)
 
@@ -193,17 +201,28 @@ def _write_view_outputs(layout: OutputLayout, config: FusionConfig, ref, kept) -
 
 
 class _Sink:
-    """Streams points to the PLY, the bounding box and (without voxels) the preview."""
+    """Streams points to the PLY and its ``.vis`` file, the bounding box and (without voxels)
+    the preview."""
 
     def __init__(self, path: Path, renderer: SplatRenderer | None) -> None:
         self.writer, self.renderer, self.bbox = PlyWriter(path), renderer, BoundingBox()
+        self.vis = VisWriter(vis_path(path))
 
     def write(self, fused) -> None:
         if len(fused.xyz):
             self.writer.write(fused.xyz, fused.normals, fused.colors)
+            self.vis.write(fused.visibility)
             self.bbox.add(fused.xyz)
             if self.renderer is not None:
                 self.renderer.add(fused.xyz, fused.colors)
+
+    def close(self) -> int:
+        self.vis.close()
+        return self.writer.close()
+
+    def abort(self) -> None:
+        self.writer.abort()
+        self.vis.abort()
 
 
 def _fuse_all(references, neighbours, cache, thresholds, sink, layout, config, on_progress):
@@ -287,12 +306,12 @@ def _fuse_to(target, references, neighbours, cache, thresholds, layout, config, 
         stats = _fuse_all(references, neighbours, cache, thresholds, sink, layout, config,
                           on_progress)
     except BaseException:
-        sink.writer.abort()
+        sink.abort()
         raise
     if stats.points == 0:
-        sink.writer.abort()
+        sink.abort()
         raise InputError(empty_message(stats, config, thresholds.min_views))
-    count, bbox = sink.writer.close(), sink.bbox.as_tuple()
+    count, bbox = sink.close(), sink.bbox.as_tuple()
     if config.voxel is not None:
         count, bbox, renderer = _downsample(raw, target, config, references[0])
     preview = None
@@ -303,12 +322,18 @@ def _fuse_to(target, references, neighbours, cache, thresholds, layout, config, 
 
 
 def _downsample(raw: Path, target: Path, config: FusionConfig, first: ViewInput):
-    """Voxel-downsample the raw cloud into ``target``; (count, bbox, renderer or None)."""
+    """Voxel-downsample the raw cloud into ``target`` (its ``.vis``: the union of the merged
+    points' images); (count, bbox, renderer or None)."""
     try:
-        cloud = voxel_downsample(read_ply(raw), config.voxel)
+        raw_cloud = read_ply(raw)
+        groups, voxels = voxel_groups(raw_cloud.xyz, config.voxel)
+        cloud = voxel_downsample(raw_cloud, config.voxel)
+        visibility = merge_visibility(groups, pad_rows(read_vis(vis_path(raw))), voxels)
     finally:
         raw.unlink(missing_ok=True)
+        vis_path(raw).unlink(missing_ok=True)
     write_ply(target, cloud.xyz, cloud.normals, cloud.colors)
+    write_vis(vis_path(target), visibility)
     box = BoundingBox()
     box.add(cloud.xyz)
     renderer = None

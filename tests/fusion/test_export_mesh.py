@@ -78,6 +78,37 @@ def test_pycolmap_stereo_fusion_of_the_export_matches_ours(exported, tmp_path):
     assert np.median(distances(theirs.xyz, ours.xyz)) < 1e-3 * size
 
 
+def test_cloud_and_visibility_go_where_colmap_looks_and_match_colmaps_own(exported, tmp_path):
+    """The export holds fused.ply(.vis) with indices into its own images; COLMAP's own fusion
+    of the workspace writes the same format, read back here, with the same index meaning."""
+    from aacvp_cli.geometry.camera import world_to_pixels
+    from aacvp_cli.io.vis import read_vis
+
+    run, ours, workspace = exported
+    assert read_ply(workspace / "fused.ply").xyz.shape == ours.xyz.shape
+    options = pycolmap.StereoFusionOptions(num_threads=1, min_num_pixels=4,
+                                           max_reproj_error=1.0, max_depth_error=0.01)
+    pycolmap.stereo_fusion(str(tmp_path / "fused.ply"), str(workspace),
+                           input_type="geometric", options=options, output_type="ply")
+    rec = pycolmap.Reconstruction(str(workspace / "sparse"))
+    order = [rec.images[i] for i in sorted(rec.images)]
+    for cloud, vis in ((workspace / "fused.ply", workspace / "fused.ply.vis"),
+                       (tmp_path / "fused.ply", tmp_path / "fused.ply.vis")):
+        xyz, rows = read_ply(cloud).xyz.astype(np.float64), read_vis(vis)
+        assert len(rows) == len(xyz)
+        hits = []
+        for k in range(0, len(xyz), max(1, len(xyz) // 500)):
+            for index in rows[k]:
+                image = order[index]
+                view = run.scene.names.index(image.name)
+                pose = image.cam_from_world().matrix()
+                uv, z = world_to_pixels(xyz[k:k + 1], run.scene.K[view], pose)
+                col, row = int(uv[0, 0]), int(uv[0, 1])
+                depth = run.depths[view][min(max(row, 0), 119), min(max(col, 0), 159)]
+                hits.append(abs(depth - z[0]) < 0.01 * z[0])
+        assert np.mean(hits) > 0.95, (cloud, np.mean(hits))
+
+
 def test_export_without_depth_maps(tmp_path, exported):
     run, _, _ = exported
     with pytest.raises(InputError, match="No depth maps"):

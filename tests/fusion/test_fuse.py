@@ -220,3 +220,42 @@ def test_depth_maps_from_other_settings_are_named(run, caplog, tmp_path):
     with caplog.at_level(logging.WARNING, logger="aacvp_cli"):
         run_fusion(run.project, run.out, CONFIG, cloud=tmp_path / "b.ply")
     assert not any("not made with the settings" in r.getMessage() for r in caplog.records)
+
+
+def _seen_by(run: GtRun, xyz: np.ndarray, view: int, tolerance: float = 0.01) -> np.ndarray:
+    """Whether each point projects inside ``view`` onto its exact depth map (within
+    ``tolerance`` relative depth). Convention: COLMAP pixels."""
+    from aacvp_cli.geometry.camera import world_to_pixels
+
+    uv, z = world_to_pixels(xyz.astype(np.float64), run.scene.K[view],
+                            run.scene.cam_from_world[view])
+    height, width = run.depths[view].shape
+    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & \
+        (uv[:, 1] < height)
+    cols = np.clip(uv[:, 0], 0, width - 1).astype(int)
+    rows = np.clip(uv[:, 1], 0, height - 1).astype(int)
+    depth = run.depths[view][rows, cols]
+    return inside & (np.abs(depth - z) <= tolerance * z)
+
+
+def test_visibility_file_lists_images_that_see_each_point(gt, fused, tmp_path):
+    from aacvp_cli.fusion.cloud import voxel_groups
+    from aacvp_cli.io.vis import read_vis, vis_path
+
+    result, cloud = fused
+    rows = read_vis(vis_path(result.cloud))
+    assert len(rows) == len(cloud)
+    assert all(len(r) >= 1 + result.min_views for r in rows)  # the reference + agreeing ones
+    sample = np.arange(0, len(cloud), max(1, len(cloud) // 2000))
+    seen = np.stack([_seen_by(gt, cloud.xyz[sample], v) for v in range(len(gt.scene.names))])
+    listed = [(k, int(i)) for k, point in enumerate(sample) for i in rows[point]]
+    share = np.mean([seen[i, k] for k, i in listed])
+    assert share > 0.97, share
+    # voxel downsampling unions the images of the merged points
+    config = dataclasses.replace(CONFIG, voxel=0.01 * gt.size)
+    coarse = run_fusion(gt.project, gt.out, config, cloud=tmp_path / "coarse.ply")
+    merged = read_vis(vis_path(coarse.cloud))
+    assert len(merged) == coarse.num_points and not list(tmp_path.glob(".*raw*"))
+    groups, count = voxel_groups(cloud.xyz, config.voxel)  # the same cloud before merging
+    assert count == len(merged)
+    assert all(set(rows[k].tolist()) <= set(merged[g].tolist()) for k, g in enumerate(groups))
