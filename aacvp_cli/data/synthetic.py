@@ -17,12 +17,12 @@ import cv2
 import numpy as np
 
 from aacvp_cli.data.cameras import OBJECT_FOV_RANGE, random_intrinsics, random_rig, ring_rig
-from aacvp_cli.data.colmap_writer import write_sparse_model
 from aacvp_cli.data.gt_depth import write_gt_depths
 from aacvp_cli.data.layout import build_object_world, build_world
 from aacvp_cli.data.render import Renderer, expose
 from aacvp_cli.data.sparse import sample_points
 from aacvp_cli.io.atomic import atomic_write_bytes, atomic_write_text
+from aacvp_cli.io.colmap_writer import write_sparse_model
 
 #: Camera-to-target distance in metres is drawn log-uniformly from this range.
 METRES_PER_UNIT = (0.8, 12.0)

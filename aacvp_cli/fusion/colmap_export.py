@@ -36,12 +36,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from aacvp_cli.data.colmap_writer import images_bin, points3d_bin, quaternion_wxyz
 from aacvp_cli.errors import InputError
 from aacvp_cli.fusion.inputs import ViewInput, fusion_neighbours, load_view, plan_inputs
 from aacvp_cli.fusion.normals import normal_map
 from aacvp_cli.io.atomic import atomic_open, atomic_write_bytes, atomic_write_text
 from aacvp_cli.io.colmap_dense import write_depth_map, write_normal_map
+from aacvp_cli.io.colmap_writer import images_bin, points3d_bin, quaternion_wxyz
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.mvsnet import mvsnet_intrinsics
 from aacvp_cli.io.views_json import read_views_json

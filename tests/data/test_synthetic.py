@@ -8,11 +8,11 @@ import pytest
 
 from aacvp_cli.data import meshes
 from aacvp_cli.data.cameras import look_at
-from aacvp_cli.data.colmap_writer import quaternion_wxyz
 from aacvp_cli.data.layout import SceneObject, World
 from aacvp_cli.data.render import Renderer
 from aacvp_cli.data.synthetic import generate_scene, write_colmap_project
 from aacvp_cli.data.textures import TextureBank, random_material
+from aacvp_cli.io.colmap_writer import quaternion_wxyz
 from aacvp_cli.io.pfm import read_pfm
 
 SIZE = (64, 48)

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from aacvp_cli.config import FusionConfig
-from aacvp_cli.data.colmap_writer import write_sparse_model
 from aacvp_cli.data.synthetic import generate_scene, write_colmap_project
 from aacvp_cli.errors import InputError
 from aacvp_cli.fusion.fuse import run_fusion
+from aacvp_cli.io.colmap_writer import write_sparse_model
 from aacvp_cli.scene.colmap import load_scene
 from aacvp_cli.scene.registration import error_limit, misregistered, reprojection_errors
 
