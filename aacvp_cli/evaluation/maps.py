@@ -177,24 +177,14 @@ def resample_nearest(image: np.ndarray, dst_size, affine=None) -> np.ndarray:
 def processed_camera(entry) -> tuple[np.ndarray, int, int] | None:
     """``(K, width, height)`` of the grid the depth map of a views.json entry is in, or None.
 
-    Reads ``extra["processed"]`` (``{"K", "width", "height"}``, or ``"size": [W, H]``); a
-    size without ``K`` means a pure resize of the full image (``K[:2] *= s``).
+    (:attr:`ReferenceEntry.processed`; None as well when the entry is malformed: the
+    evaluation then falls back to the image's own camera).
     """
-    processed = entry.extra.get("processed") if entry is not None else None
-    if not isinstance(processed, dict):
-        return None
     try:
-        if "size" in processed:
-            width, height = (int(v) for v in processed["size"])
-        else:
-            width, height = int(processed["width"]), int(processed["height"])
-        if "K" in processed:
-            K = np.asarray(processed["K"], dtype=np.float64).reshape(3, 3)
-        else:
-            K = scaled_K(entry.K, (entry.width, entry.height), (width, height))
-    except (KeyError, TypeError, ValueError):
+        grid = entry.processed if entry is not None else None
+    except ValueError:
         return None
-    return K, width, height
+    return None if grid is None else (grid.K, grid.width, grid.height)
 
 
 def scaled_K(K: np.ndarray, size, new_size) -> np.ndarray:

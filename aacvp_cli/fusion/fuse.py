@@ -13,7 +13,6 @@ Convention: COLMAP pixels throughout (see :mod:`aacvp_cli.geometry.consistency`)
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -37,10 +36,11 @@ from aacvp_cli.fusion.inputs import (
     stale_depth_maps,
 )
 from aacvp_cli.fusion.preview import SplatRenderer, save_preview
-from aacvp_cli.io.atomic import atomic_write_bytes, atomic_write_text
+from aacvp_cli.io.atomic import atomic_write_bytes
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import write_pfm
 from aacvp_cli.io.ply import PlyWriter, read_ply, write_ply
+from aacvp_cli.io.run_json import RunRecord
 from aacvp_cli.io.views_json import read_views_json
 from aacvp_cli.io.vis import (
     VisWriter,
@@ -349,15 +349,11 @@ def _record(layout: OutputLayout, config: FusionConfig, result: FusionResult) ->
     Without a run record of the depth stage (e.g. depth maps from another tool) nothing is
     written: a ``run.json`` without the depth stage's header would look corrupt to it.
     """
-    try:
-        data = json.loads(layout.run_json.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    record = RunRecord(layout.run_json, quiet=True)
+    if not record.exists:
         return
-    if not isinstance(data, dict) or "format" not in data:
-        return
-    data["fusion"] = {"config": config.to_dict(), **result.to_dict()}
     try:
-        atomic_write_text(layout.run_json, json.dumps(data, indent=2) + "\n")
+        record.set("fusion", {"config": config.to_dict(), **result.to_dict()})
     except OSError as exc:
         log.warning("Could not update %s: %s", layout.run_json, exc.strerror or exc)
 

@@ -17,7 +17,6 @@ Convention: COLMAP pixels; arrays are row 0 at the top; depth 0 means no depth.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from aacvp_cli.geometry.consistency import pad_depth
 from aacvp_cli.io.images import read_image_rgb
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm
+from aacvp_cli.io.run_json import RunRecord
 from aacvp_cli.io.views_json import ViewsFile
 from aacvp_cli.scene.model import Scene
 from aacvp_cli.scene.views import select_sources
@@ -58,17 +58,14 @@ class ViewInput:
 
 def _grid(entry, view) -> tuple[np.ndarray, int, int, str]:
     """(K, width, height, source) of one view's depth grid (processed entry, else full size)."""
-    processed = None if entry is None else entry.extra.get("processed")
-    if not processed:
-        return view.K, view.width, view.height, "its camera (views.json has no processed grid)"
     try:
-        K = np.asarray(processed["K"], dtype=np.float64).reshape(3, 3)
-        return K, int(processed["width"]), int(processed["height"]), "views.json"
-    except (KeyError, TypeError, ValueError) as exc:
+        grid = None if entry is None else entry.processed
+    except ValueError as exc:
         raise InputError(
-            f"views.json has a malformed 'processed' entry for {view.name} ({exc!r}); rerun "
-            "`aacvp depth` for it."
-        ) from exc
+            f"views.json has a {exc} for {view.name}; rerun `aacvp depth` for it.") from None
+    if grid is None:
+        return view.K, view.width, view.height, "its camera (views.json has no processed grid)"
+    return grid.K, grid.width, grid.height, "views.json"
 
 
 def resolve_refs(scene: Scene, refs: list[str] | None) -> list[int]:
@@ -112,16 +109,7 @@ def stale_depth_maps(layout: OutputLayout, inputs: list[ViewInput]) -> list[str]
     not recorded at all, is stale. Without a readable ``run.json`` (maps from elsewhere)
     nothing is stale.
     """
-    try:
-        data = json.loads(layout.run_json.read_text(encoding="utf-8"))
-        current, records = data["config_hash"], data.get("references", {})
-    except (OSError, ValueError, KeyError, TypeError):
-        return []
-    if not isinstance(records, dict):
-        return []
-    return [v.name for v in inputs
-            if not isinstance(records.get(v.name), dict)
-            or records[v.name].get("config_hash") != current]
+    return RunRecord(layout.run_json, quiet=True).stale([v.name for v in inputs])
 
 
 def fusion_neighbours(scene: Scene, inputs: list[ViewInput], references: list[ViewInput],

@@ -8,13 +8,13 @@ samples the source at ``(x + 0.5) / s - 0.5``), so nothing is ever cropped.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from aacvp_cli.geometry.camera import scale_intrinsics
 from aacvp_cli.io.images import read_image_rgb
+from aacvp_cli.io.views_json import ProcessedGrid
 from aacvp_cli.scene.model import View
 
 #: The coarsest pyramid level gets at least this many pixels on its short side (auto levels).
@@ -22,26 +22,7 @@ COARSEST_MIN_SIDE = 64
 MAX_LEVELS = 6
 
 
-@dataclass(frozen=True)
-class ProcessedSize:
-    """The image grid depth is computed in: ``width x height`` and its intrinsics ``K``.
-
-    ``scale`` is ``width / original width`` (the vertical scale differs from it only by the
-    rounding of ``height``; ``K`` holds both exactly).
-    """
-
-    width: int
-    height: int
-    K: np.ndarray
-    scale: float
-
-    def to_dict(self) -> dict:
-        """The ``extra["processed"]`` entry of ``views.json``."""
-        return {"width": int(self.width), "height": int(self.height),
-                "K": np.asarray(self.K, dtype=np.float64).tolist(), "scale": float(self.scale)}
-
-
-def processed_size(view: View, max_size: int) -> ProcessedSize:
+def processed_size(view: View, max_size: int) -> ProcessedGrid:
     """The size used for ``view``: longest side at most ``max_size``, never enlarged.
 
     Convention: pixel-centre; ``K`` scaled by ``(w / W, h / H)``.
@@ -50,7 +31,7 @@ def processed_size(view: View, max_size: int) -> ProcessedSize:
     width = max(1, round(view.width * factor))
     height = max(1, round(view.height * factor))
     sx, sy = width / view.width, height / view.height
-    return ProcessedSize(width, height, scale_intrinsics(view.K, sx, sy), sx)
+    return ProcessedGrid(width, height, scale_intrinsics(view.K, sx, sy), sx)
 
 
 def auto_levels(short_side: int, min_side: int = COARSEST_MIN_SIDE) -> int:
@@ -61,7 +42,7 @@ def auto_levels(short_side: int, min_side: int = COARSEST_MIN_SIDE) -> int:
     return min(MAX_LEVELS, int(math.floor(math.log2(short_side / min_side))))
 
 
-def load_processed_image(view: View, size: ProcessedSize) -> np.ndarray:
+def load_processed_image(view: View, size: ProcessedGrid) -> np.ndarray:
     """``(h, w, 3)`` float32 RGB in [0, 1] of ``view`` resized to ``size``.
 
     Raises ``InputError`` naming the file when it is missing, corrupt or of the wrong size.

@@ -1,10 +1,7 @@
-"""Per-reference outputs (depth, confidence, preview) and ``run.json``, the record of a run.
+"""Per-reference outputs (depth, confidence, preview), their completeness, and what goes into
+``run.json``'s header (config hash, versions); the file itself is :mod:`aacvp_cli.io.run_json`'s.
 
-``run.json`` holds the resolved configuration, versions, the weights' sha256 and a hash of
-everything that changes the depth maps (``config_hash``); every finished reference is listed
-under ``references`` with the hash it was computed with. A rerun skips a reference whose
-outputs exist, read back complete and carry the current hash. Keys other stages add to
-``run.json`` (e.g. ``fusion``) are kept.
+A rerun skips a reference whose outputs exist, read back complete and carry the current hash.
 """
 
 from __future__ import annotations
@@ -23,14 +20,13 @@ from aacvp_cli import __version__
 from aacvp_cli.errors import AacvpError
 from aacvp_cli.inference.predict import DepthPrediction
 from aacvp_cli.inference.preview import write_preview
-from aacvp_cli.io.atomic import atomic_write_text
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm, write_pfm
+from aacvp_cli.io.run_json import RunRecord
 
 log = logging.getLogger(__name__)
 
-RUN_FORMAT = "aacvp-run"
-RUN_VERSION = 1
+__all__ = ["RunRecord", "config_hash", "outputs_complete", "versions", "write_outputs"]
 
 
 def write_outputs(layout: OutputLayout, name: str, prediction: DepthPrediction,
@@ -74,61 +70,3 @@ def versions() -> dict[str, str]:
             "torch": torch.__version__, "numpy": np.__version__, "opencv": cv2.__version__,
             "pycolmap": getattr(pycolmap, "__version__", "unknown"),
             "platform": platform.platform()}
-
-
-class RunRecord:
-    """The content of ``run.json``, read once and rewritten atomically after every change."""
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self.data = self._read()
-
-    def _read(self) -> dict[str, Any]:
-        if not self.path.is_file():
-            return {}
-        try:
-            data = json.loads(self.path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            log.warning("Ignoring the unreadable %s (%s); every reference is redone.",
-                        self.path, exc)
-            return {}
-        if not isinstance(data, dict) or data.get("format") != RUN_FORMAT:
-            log.warning("Ignoring %s: it is not an aacvp run record.", self.path)
-            return {}
-        return data
-
-    @property
-    def references(self) -> dict[str, dict]:
-        refs = self.data.get("references")
-        return refs if isinstance(refs, dict) else {}
-
-    def finished_with(self, name: str, digest: str) -> bool:
-        """Whether ``name`` was finished with the configuration hash ``digest``."""
-        entry = self.references.get(name)
-        return isinstance(entry, dict) and entry.get("config_hash") == digest
-
-    def start(self, header: dict[str, Any]) -> None:
-        """Set the run's header (config, versions, weights, hash); keep earlier references."""
-        references = self.references
-        self.data.update(header)
-        self.data.update({"format": RUN_FORMAT, "version": RUN_VERSION,
-                          "references": references})
-        self.data.setdefault("failures", {})
-        self.save()
-
-    def finish_reference(self, name: str, info: dict[str, Any]) -> None:
-        self.data.setdefault("references", {})[name] = info
-        self.data.setdefault("failures", {}).pop(name, None)
-        self.save()
-
-    def fail_reference(self, name: str, message: str) -> None:
-        self.data.setdefault("references", {}).pop(name, None)
-        self.data.setdefault("failures", {})[name] = message
-        self.save()
-
-    def set(self, key: str, value: Any) -> None:
-        self.data[key] = value
-        self.save()
-
-    def save(self) -> None:
-        atomic_write_text(self.path, json.dumps(self.data, indent=2, default=str) + "\n")

@@ -20,8 +20,6 @@ from aacvp_cli.scene.plan import reference_entry, views_file
 from aacvp_cli.scene.ranges import DEFAULT_MARGIN, estimate_depth_range, require_points
 from aacvp_cli.scene.views import select_sources
 
-PROCESSED_KEY = "processed"
-
 
 @dataclass
 class DepthPlan:
@@ -63,7 +61,7 @@ def plan_depth(
             plan.failures[view.name] = str(exc)
             continue
         entry = reference_entry(scene, selection, depth)
-        entry.extra[PROCESSED_KEY] = processed_size(view, max_size).to_dict()
+        entry.set_processed(processed_size(view, max_size))
         plan.entries.append(entry)
         plan.indices.append(selection.ref)
     return plan

@@ -29,12 +29,11 @@ from aacvp_cli.inference.engine import (
     memory_budget_gb,
     release_memory,
 )
-from aacvp_cli.inference.images import ProcessedSize, load_processed_image
+from aacvp_cli.inference.images import load_processed_image
 from aacvp_cli.inference.outputs import RunRecord, outputs_complete, write_outputs
-from aacvp_cli.inference.plan import PROCESSED_KEY
 from aacvp_cli.inference.predict import DepthPrediction, ViewInput, predict_depth
 from aacvp_cli.io.layout import OutputLayout
-from aacvp_cli.io.views_json import ReferenceEntry
+from aacvp_cli.io.views_json import ProcessedGrid, ReferenceEntry
 from aacvp_cli.scene.model import Scene
 
 log = logging.getLogger(__name__)
@@ -104,7 +103,7 @@ class DepthRunner:
         self.volume_budget = int(VOLUME_SHARE * gib)
         self.tile = ctx.config.tile
         self.cache = FeatureCache(self._compute_features, int(CACHE_SHARE * gib))
-        self.sizes: dict[int, ProcessedSize] = {}
+        self.sizes: dict[int, ProcessedGrid] = {}
         self.bad_images: dict[int, str] = {}
         self.index_of = {v.image_id: i for i, v in enumerate(ctx.scene.views)}
 
@@ -200,8 +199,8 @@ class DepthRunner:
     def _skippable(self, entry: ReferenceEntry, overwrite: bool) -> bool:
         if overwrite or not self.ctx.record.finished_with(entry.name, self.ctx.digest):
             return False
-        size = entry.extra[PROCESSED_KEY]
-        return outputs_complete(self.ctx.layout, entry.name, (size["width"], size["height"]))
+        grid = _size_of(entry)
+        return outputs_complete(self.ctx.layout, entry.name, (grid.width, grid.height))
 
     # --------------------------------------------------------------------- loop
     def run(self, indices: list[int], entries: list[ReferenceEntry], overwrite: bool,
@@ -248,13 +247,14 @@ class DepthRunner:
         self.on_progress(ProgressEvent("done", entry.name, seconds=info["seconds"]))
 
 
-def _size_of(entry: ReferenceEntry) -> ProcessedSize:
-    p = entry.extra[PROCESSED_KEY]
-    return ProcessedSize(int(p["width"]), int(p["height"]), np.asarray(p["K"], np.float64),
-                         float(p["scale"]))
+def _size_of(entry: ReferenceEntry) -> ProcessedGrid:
+    grid = entry.processed
+    if grid is None:
+        raise ValueError(f"{entry.name} has no processed grid in views.json (plan it first)")
+    return grid
 
 
-def _scaled(ctx: RunContext, index: int) -> ProcessedSize:
+def _scaled(ctx: RunContext, index: int) -> ProcessedGrid:
     from aacvp_cli.inference.images import processed_size
 
     return processed_size(ctx.scene.views[index], ctx.config.max_size)

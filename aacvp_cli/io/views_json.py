@@ -28,6 +28,50 @@ VERSION = 1
 PROCESSED_KEY = "processed"
 
 
+@dataclass(frozen=True)
+class ProcessedGrid:
+    """The image grid the depth stage works in: ``width x height`` and its intrinsics ``K``.
+
+    ``scale`` is ``width / original width`` (the vertical scale differs from it only by the
+    rounding of ``height``; ``K`` holds both exactly). Stored under ``processed``.
+    Convention: COLMAP pixels (``K[:2]`` scaled by ``(w / W, h / H)``).
+    """
+
+    width: int
+    height: int
+    K: np.ndarray
+    scale: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"width": int(self.width), "height": int(self.height),
+                "K": np.asarray(self.K, dtype=np.float64).tolist(), "scale": float(self.scale)}
+
+    @classmethod
+    def from_dict(cls, data: Any, K: np.ndarray, size: tuple[int, int]) -> ProcessedGrid:
+        """Parse a ``processed`` entry of an image with full-size ``K`` and ``size`` (W, H).
+
+        Also reads the older spelling ``"size": [w, h]``; a grid without ``K`` is a pure
+        resize of the full image. Raises ``ValueError`` when the entry is malformed.
+        """
+        try:
+            if "size" in data:
+                width, height = (int(v) for v in data["size"])
+            else:
+                width, height = int(data["width"]), int(data["height"])
+            if "K" in data:
+                grid_K = np.asarray(data["K"], dtype=np.float64).reshape(3, 3)
+            else:
+                grid_K = np.asarray(K, dtype=np.float64).copy()
+                grid_K[0] *= width / size[0]
+                grid_K[1] *= height / size[1]
+            scale = float(data.get("scale", width / size[0]))
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise ValueError(f"malformed '{PROCESSED_KEY}' entry ({exc!r})") from None
+        if width < 1 or height < 1:
+            raise ValueError(f"'{PROCESSED_KEY}' grid of {width}x{height} pixels")
+        return cls(width, height, grid_K, scale)
+
+
 @dataclass
 class SourceEntry:
     """One source view of a reference."""
@@ -64,6 +108,18 @@ class ReferenceEntry:
     depth_range_source: str = "reference"
     fallback: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def processed(self) -> ProcessedGrid | None:
+        """The depth stage's grid of this image (None before the depth stage planned it);
+        ``ValueError`` when the entry is malformed."""
+        data = self.extra.get(PROCESSED_KEY)
+        if data is None:
+            return None
+        return ProcessedGrid.from_dict(data, self.K, (self.width, self.height))
+
+    def set_processed(self, grid: ProcessedGrid) -> None:
+        self.extra[PROCESSED_KEY] = grid.to_dict()
 
     def to_dict(self) -> dict[str, Any]:
         out = {

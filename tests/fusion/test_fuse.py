@@ -206,7 +206,8 @@ def test_depth_maps_from_other_settings_are_named(run, caplog, tmp_path):
     records = {name: {"config_hash": "new"} for name in names}
     records[names[1]] = {"config_hash": "old"}  # made by an earlier run with other weights
     del records[names[2]]  # on disk but never recorded
-    (run.out / "run.json").write_text(json.dumps({"config_hash": "new", "references": records}))
+    (run.out / "run.json").write_text(json.dumps(
+        {"format": "aacvp-run", "config_hash": "new", "references": records}))
     with caplog.at_level(logging.WARNING, logger="aacvp_cli"):
         run_fusion(run.project, run.out, CONFIG, cloud=tmp_path / "a.ply")
     messages = [r.getMessage() for r in caplog.records]
@@ -216,7 +217,8 @@ def test_depth_maps_from_other_settings_are_named(run, caplog, tmp_path):
 
     caplog.clear()
     records[names[1]] = records[names[2]] = {"config_hash": "new"}
-    (run.out / "run.json").write_text(json.dumps({"config_hash": "new", "references": records}))
+    (run.out / "run.json").write_text(json.dumps(
+        {"format": "aacvp-run", "config_hash": "new", "references": records}))
     with caplog.at_level(logging.WARNING, logger="aacvp_cli"):
         run_fusion(run.project, run.out, CONFIG, cloud=tmp_path / "b.ply")
     assert not any("not made with the settings" in r.getMessage() for r in caplog.records)

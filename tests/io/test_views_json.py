@@ -48,3 +48,25 @@ def test_bad_files(tmp_path):
                                                     "references": [{"name": "a"}]}))
     with pytest.raises(InputError, match="malformed reference"):
         read_views_json(tmp_path / "views.json")
+
+
+def test_processed_grid_is_read_in_one_place_with_both_spellings():
+    import numpy as np
+    import pytest
+
+    from aacvp_cli.io.views_json import ProcessedGrid, ReferenceEntry
+
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    entry = ReferenceEntry("a.png", 1, K, 64, 48, [], (1.0, 2.0))
+    assert entry.processed is None
+    grid = ProcessedGrid(32, 24, K * [[0.5], [0.5], [1]], 0.5)
+    entry.set_processed(grid)
+    again = ReferenceEntry.from_dict(entry.to_dict()).processed
+    assert (again.width, again.height, again.scale) == (32, 24, 0.5)
+    assert np.allclose(again.K, grid.K)
+    entry.extra["processed"] = {"size": [32, 24]}  # older spelling, no K: a pure resize
+    assert np.allclose(entry.processed.K, grid.K) and entry.processed.scale == 0.5
+    for broken in ({"width": 32}, {"width": "x", "height": 2}, {"size": [0, 24]}, [1, 2]):
+        entry.extra["processed"] = broken
+        with pytest.raises(ValueError, match="processed"):
+            entry.processed  # noqa: B018
