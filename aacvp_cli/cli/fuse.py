@@ -124,7 +124,7 @@ def _fuse(project: Path, out: Path | None, run: Path | None, images: Path | None
 
     paths = resolve_project(project, images)
     run_dir = Path(run) if run is not None else default_output_dir(paths.root)
-    if not (run_dir / "depth").is_dir():
+    if not OutputLayout(run_dir).depth_dir.is_dir():
         raise InputError(f"No depth/ folder in {run_dir}; run `aacvp depth` or `aacvp "
                          "reconstruct` first, or pass --run DIR with the folder that holds it.")
     ensure_writable_dir(run_dir)

@@ -27,6 +27,7 @@ from aacvp_cli.evaluation.maps import (
     run_root,
 )
 from aacvp_cli.evaluation.metrics import DEFAULT_THRESHOLDS, DepthSums, depth_sums
+from aacvp_cli.io.layout import OutputLayout
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +71,7 @@ def _views_entries(pred_files: dict[str, Path]) -> dict:
 
     name, file = next(iter(pred_files.items()))
     root = run_root(file, name)
-    views_json = root / "views.json" if root is not None else None
+    views_json = OutputLayout(root).views_json if root is not None else None
     if views_json is None or not views_json.is_file():
         return {}
     try:

@@ -20,6 +20,7 @@ import numpy as np
 
 from aacvp_cli.errors import InputError
 from aacvp_cli.io.colmap_dense import read_depth_map
+from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm
 
 #: Suffixes of depth files, longest first so ``.geometric.bin`` wins over ``.bin``.
@@ -140,7 +141,7 @@ def run_root(depth_file: Path, name: str) -> Path | None:
 def confidence_path(depth_file: Path, name: str) -> Path | None:
     """``<run>/confidence/<name>.pfm`` for a map in ``<run>/depth/``; None elsewhere."""
     root = run_root(depth_file, name)
-    return None if root is None else root / "confidence" / f"{name}.pfm"
+    return None if root is None else OutputLayout(root).confidence(name)
 
 
 def pixel_map(src_size, dst_size, affine=None) -> tuple[np.ndarray, np.ndarray]:

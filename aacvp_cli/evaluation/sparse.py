@@ -26,6 +26,7 @@ import numpy as np
 from aacvp_cli.errors import InputError
 from aacvp_cli.evaluation.maps import collect_maps, processed_camera, read_depth, scaled_K
 from aacvp_cli.geometry.camera import world_to_pixels
+from aacvp_cli.io.layout import OutputLayout
 
 LEVELS = (0.01, 0.02, 0.05)
 FLAG_DROP = 0.2
@@ -169,7 +170,7 @@ def _pool(images: list[SparseImage]) -> SparseImage:
 def _run_entries(run: Path) -> dict:
     from aacvp_cli.io.views_json import read_views_json
 
-    path = run / "views.json"
+    path = OutputLayout(run).views_json
     return {r.name: r for r in read_views_json(path).references} if path.is_file() else {}
 
 

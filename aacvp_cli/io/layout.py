@@ -29,11 +29,15 @@ class OutputLayout:
         return self.root / "undistorted"
 
     @property
+    def depth_dir(self) -> Path:
+        return self.root / "depth"
+
+    @property
     def cloud(self) -> Path:
         return self.root / "scene.ply"
 
     def depth(self, name: str) -> Path:
-        return self.root / "depth" / f"{name}.pfm"
+        return self.depth_dir / f"{name}.pfm"
 
     def confidence(self, name: str) -> Path:
         return self.root / "confidence" / f"{name}.pfm"
