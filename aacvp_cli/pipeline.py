@@ -60,17 +60,36 @@ def check_config(config: InferenceConfig) -> None:
         raise InputError(f"--tile must be at least 16 pixels, not {config.tile}.")
 
 
-def open_project(project: Path, images: Path | None = None,
-                 out: Path | None = None) -> tuple[Scene, Path]:
-    """``(scene, out_dir)`` of a project: the loaded scene and a writable output folder."""
+def output_dir(project: Path, images: Path | None = None, out: Path | None = None) -> Path:
+    """The run folder of a project (``out``, default ``PROJECT/aacvp``), created and checked
+    writable; ``InputError`` when the project or the folder is unusable."""
     from aacvp_cli.io.atomic import ensure_writable_dir
     from aacvp_cli.io.layout import default_output_dir
-    from aacvp_cli.scene.colmap import load_scene, resolve_project
+    from aacvp_cli.scene.colmap import resolve_project
 
     paths = resolve_project(project, images)
-    out_dir = ensure_writable_dir(Path(out) if out is not None else default_output_dir(paths.root))
-    scene = load_scene(project, images=images, out_dir=out_dir, check_images=False)
+    return ensure_writable_dir(Path(out) if out is not None else default_output_dir(paths.root))
+
+
+def open_project(project: Path, images: Path | None = None, out: Path | None = None,
+                 check_images: bool = False) -> tuple[Scene, Path]:
+    """``(scene, out_dir)`` of a project: the loaded scene and a writable output folder.
+
+    ``check_images=False`` (the depth stage's way) lets one unreadable image fail alone.
+    """
+    from aacvp_cli.scene.colmap import load_scene
+
+    out_dir = output_dir(project, images, out)
+    scene = load_scene(project, images=images, out_dir=out_dir, check_images=check_images)
     return scene, out_dir
+
+
+def resolve_refs(scene: Scene, refs: Sequence[str | int] | None) -> list[int] | None:
+    """Indices into ``scene.views`` of image ids or names (None stays None: every image).
+
+    Unknown names raise ``InputError`` with close matches; duplicates go, the order stays.
+    """
+    return None if refs is None else scene.require_views(refs)
 
 
 def _header(config: InferenceConfig, weights: Path, model, device, levels: int) -> dict:
@@ -230,7 +249,7 @@ def reconstruct(
     """
     resolve_weights(weights)
     scene, out_dir = open_project(project, images, out)
-    indices = None if refs is None else [_index_of(scene, r) for r in refs]
+    indices = resolve_refs(scene, refs)
     summary = depth_maps(scene, out_dir, indices, config, weights, overwrite, on_progress)
     result = ReconstructResult(summary)
     if fuse_cloud and (summary.done or summary.skipped):
@@ -247,7 +266,3 @@ def fusion_device(device: str) -> str:
 
     resolved = resolve_device(str(device))
     return str(resolved) if resolved.type == "cuda" else "cpu"
-
-
-def _index_of(scene: Scene, ref: str | int) -> int:
-    return scene.require_view(ref)

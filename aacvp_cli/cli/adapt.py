@@ -17,7 +17,6 @@ from aacvp_cli.cli.options import (
     ThreadsOpt,
     WeightsOpt,
 )
-from aacvp_cli.cli.views import prepare_output
 
 ProjectArg = Annotated[Path, typer.Argument(help="COLMAP project (default: the current folder).")]
 MinutesOpt = Annotated[float, typer.Option("--minutes", min=0.01,
@@ -31,12 +30,12 @@ def run_adapt(project: Path, out: Path | None, images: Path | None, weights: Pat
     import torch
 
     from aacvp_cli.inference.engine import resolve_device
-    from aacvp_cli.pipeline import resolve_weights
+    from aacvp_cli.pipeline import output_dir, resolve_weights
     from aacvp_cli.training.adapt import AdaptConfig, adapt, prepare_project
 
     if threads:
         torch.set_num_threads(threads)
-    _, out_dir = prepare_output(project, images, out)
+    out_dir = output_dir(project, images, out)
     cfg = AdaptConfig(minutes=minutes, held_out=held_out, photometric=photometric, seed=seed,
                       device=str(resolve_device(device)))
     resolve_weights(weights)

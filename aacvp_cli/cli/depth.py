@@ -30,7 +30,6 @@ from aacvp_cli.cli.options import (
     TileOpt,
     WeightsOpt,
 )
-from aacvp_cli.cli.views import prepare_output, resolve_ref
 from aacvp_cli.errors import InputError
 
 RefsOpt = Annotated[
@@ -107,14 +106,11 @@ class ProgressView:
 def run_depth_stage(project, images, out, refs, config, weights, overwrite, echo=True,
                     transient=False):
     """Load the project, resolve ``refs`` and run the depth stage under a progress bar."""
-    from aacvp_cli.pipeline import depth_maps, resolve_weights
+    from aacvp_cli.pipeline import depth_maps, open_project, resolve_refs, resolve_weights
 
     resolve_weights(weights)
-    _, out_dir = prepare_output(project, images, out)
-    from aacvp_cli.scene.colmap import load_scene
-
-    scene = load_scene(project, images=images, out_dir=out_dir, check_images=False)
-    indices = None if refs is None else [resolve_ref(scene, r) for r in refs]
+    scene, out_dir = open_project(project, images, out)
+    indices = resolve_refs(scene, refs)
     with make_progress(transient=transient) as progress:
         summary = depth_maps(scene, out_dir, indices, config, weights, overwrite,
                              ProgressView(progress, "depth", echo))
@@ -242,9 +238,10 @@ def reconstruct_command(
 
 
 def _fuse_stage(project, images, summary, scene, refs) -> None:
-    from aacvp_cli.pipeline import fuse, fusion_device
+    from aacvp_cli.pipeline import fuse, fusion_device, resolve_refs
 
-    names = None if refs is None else [scene.views[resolve_ref(scene, r)].name for r in refs]
+    indices = resolve_refs(scene, refs)
+    names = None if indices is None else [scene.views[i].name for i in indices]
     with make_progress() as progress:
         task = progress.add_task("fusion", total=None, status="")
 

@@ -48,15 +48,13 @@ def export_mvsnet_command(
     = False,
 ) -> None:
     """Write cams/*_cam.txt, images/*.jpg and pair.txt as MVSNet-style tools read them."""
-    from aacvp_cli.cli.views import prepare_output
     from aacvp_cli.io.atomic import ensure_writable_dir
-    from aacvp_cli.scene.colmap import load_scene
+    from aacvp_cli.pipeline import open_project
     from aacvp_cli.scene.export import export_mvsnet
     from aacvp_cli.scene.plan import plan_references
 
-    _, work_dir = prepare_output(project, images, work)
+    scene, _ = open_project(project, images, work, check_images=True)
     out_dir = ensure_writable_dir(out)
-    scene = load_scene(project, images=images, out_dir=work_dir)
     entries = plan_references(scene, num_src=num_src, depth_range=depth_range)
     with image_progress("export", total=len(entries)) as on_image:
         export_mvsnet(scene, entries, out_dir, num_depth=num_depth, colmap_pixels=colmap_pixels,

@@ -23,22 +23,6 @@ from aacvp_cli.errors import InputError
 log = logging.getLogger("aacvp_cli.cli.views")
 
 
-def resolve_ref(scene, ref: str) -> int:
-    """Index into ``scene.views`` of ``--ref`` (image id or name); suggests close names."""
-    return scene.require_view(ref)
-
-
-def prepare_output(project: Path, images: Path | None, out: Path | None):
-    """``(paths, out_dir)``: the project's folders and a writable output folder."""
-    from aacvp_cli.io.atomic import ensure_writable_dir
-    from aacvp_cli.io.layout import default_output_dir
-    from aacvp_cli.scene.colmap import resolve_project
-
-    paths = resolve_project(project, images)
-    out_dir = Path(out) if out is not None else default_output_dir(paths.root)
-    return paths, ensure_writable_dir(out_dir)
-
-
 def _header(entry, error: float, limit: float) -> str:
     """One line per reference; ``error``: its sparse points' mean reprojection error (px)."""
     dmin, dmax = entry.depth_range
@@ -93,13 +77,12 @@ def register(app: typer.Typer) -> None:
             views_to_json,
             write_views_json,
         )
-        from aacvp_cli.scene.colmap import load_scene
+        from aacvp_cli.pipeline import open_project
         from aacvp_cli.scene.plan import plan_references, views_file
         from aacvp_cli.scene.registration import error_limit, reprojection_errors
 
-        _, out_dir = prepare_output(project, images, out)
-        scene = load_scene(project, images=images, out_dir=out_dir)
-        shown = None if ref is None else resolve_ref(scene, ref)
+        scene, out_dir = open_project(project, images, out, check_images=True)
+        shown = None if ref is None else scene.require_view(ref)
         if num_src is None:
             num_src = InferenceConfig().num_src
         if num_src < 1:

@@ -73,9 +73,7 @@ def resolve_refs(scene: Scene, refs: list[str] | None) -> list[int]:
 
     Unknown names raise ``InputError``; duplicates are dropped, the order is kept.
     """
-    if refs is None:
-        return list(range(len(scene.views)))
-    return list(dict.fromkeys(scene.require_view(ref) for ref in refs))
+    return list(range(len(scene.views))) if refs is None else scene.require_views(refs)
 
 
 def plan_inputs(

@@ -101,6 +101,11 @@ class Scene:
                 return i
         return -1
 
+    def require_views(self, refs) -> list[int]:
+        """Indices of image ids or names (:meth:`require_view` each); duplicates go, the
+        order stays."""
+        return list(dict.fromkeys(self.require_view(ref) for ref in refs))
+
     def require_view(self, ref: str | int) -> int:
         """:meth:`view_index`, or ``InputError`` naming close image names when absent."""
         index = self.view_index(ref)
