@@ -174,7 +174,7 @@ def depth_command(
     """Depth map of one reference image (--ref: id or name) with its sources and range.
 
     Writes depth/, confidence/ and preview/ files of the image, its views.json entry and run.json
-    under --out (default PROJECT/aacvp).
+    under --run (default PROJECT/aacvp).
     """
     refs = split_refs(ref)
     if not refs:

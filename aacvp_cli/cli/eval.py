@@ -15,7 +15,7 @@ import typer
 
 from aacvp_cli.cli.console import image_progress, stdout_console
 from aacvp_cli.cli.errors import handle_errors
-from aacvp_cli.cli.options import ImagesOpt, JsonOpt, ProjectArg
+from aacvp_cli.cli.options import ImagesOpt, JsonOpt, ProjectArg, RunOpt
 from aacvp_cli.errors import InputError
 
 eval_app = typer.Typer(
@@ -254,8 +254,10 @@ def _sparse_table(report):
 @handle_errors
 def eval_sparse(
     project: ProjectArg = Path("."),
-    run: Annotated[Path | None, typer.Argument(help="Run folder with depth/ (default: "
-                                               "PROJECT/aacvp).")] = None,
+    run_arg: Annotated[Path | None, typer.Argument(
+        metavar="[RUN]", help="Run folder with depth/ (default: PROJECT/aacvp); or --run.",
+        show_default=False)] = None,
+    run: RunOpt = None,
     images: ImagesOpt = None,
     flag_drop: Annotated[float, typer.Option(
         "--flag-drop", help="Flag images whose within-1% share is this far below the median.")]
@@ -269,6 +271,9 @@ def eval_sparse(
     from aacvp_cli.evaluation.sparse import sparse_check
 
     _existing(project, "project folder")
+    if run_arg is not None and run is not None and run_arg != run:
+        raise InputError("Pass the run folder once: as RUN or as --run.")
+    run = run if run is not None else run_arg
     with image_progress("eval sparse") as on_image:
         report = sparse_check(project, run, images=images, flag_drop=flag_drop,
                               skip_missing=skip_missing, on_image=on_image)

@@ -14,7 +14,14 @@ import typer
 
 from aacvp_cli.cli.console import image_progress
 from aacvp_cli.cli.errors import handle_errors
-from aacvp_cli.cli.options import DepthRangeOpt, ImagesOpt, ProjectArg, RunOpt
+from aacvp_cli.cli.options import (
+    DepthRangeOpt,
+    ImagesOpt,
+    ProjectArg,
+    RunOpt,
+    WorkOpt,
+    renamed,
+)
 from aacvp_cli.errors import InputError
 
 export_app = typer.Typer(
@@ -24,11 +31,6 @@ export_app = typer.Typer(
 )
 
 ExportOutOpt = Annotated[Path, typer.Option("--out", "-o", help="Folder to write the export to.")]
-WorkOpt = Annotated[
-    Path | None,
-    typer.Option("--work", help="aacvp output folder, for undistorted images "
-                 "(default: PROJECT/aacvp)."),
-]
 
 
 @export_app.command("mvsnet")
@@ -37,6 +39,7 @@ def export_mvsnet_command(
     out: ExportOutOpt,
     project: ProjectArg = Path("."),
     images: ImagesOpt = None,
+    run: RunOpt = None,
     work: WorkOpt = None,
     num_src: Annotated[int, typer.Option("--num-src", min=1, help="Sources per reference in "
                                          "pair.txt.")] = 10,
@@ -53,8 +56,9 @@ def export_mvsnet_command(
     from aacvp_cli.scene.export import export_mvsnet
     from aacvp_cli.scene.plan import plan_references
 
-    scene, _ = open_project(project, images, work, check_images=True)
-    out_dir = ensure_writable_dir(out)
+    run = renamed(run, work, "--run", "--work")
+    scene, _ = open_project(project, images, run, check_images=True)
+    out_dir = ensure_writable_dir(out, "--out")
     entries = plan_references(scene, num_src=num_src, depth_range=depth_range)
     with image_progress("export", total=len(entries)) as on_image:
         export_mvsnet(scene, entries, out_dir, num_depth=num_depth, colmap_pixels=colmap_pixels,
@@ -68,6 +72,7 @@ def export_colmap_command(
     project: ProjectArg = Path("."),
     images: ImagesOpt = None,
     run: RunOpt = None,
+    work: WorkOpt = None,
     min_conf: Annotated[float, typer.Option("--min-conf", help="Depth with a lower confidence "
                         "is written as 0.")] = 0.1,
     num_neighbours: Annotated[int, typer.Option("--num-neighbours", min=1, help="Neighbours per "
@@ -89,11 +94,12 @@ def export_colmap_command(
     from aacvp_cli.io.layout import default_output_dir
     from aacvp_cli.scene.colmap import load_scene, resolve_project
 
+    run = renamed(run, work, "--run", "--work")
     paths = resolve_project(project, images)
     run_dir = Path(run) if run is not None else default_output_dir(paths.root)
     if mask_dir is not None and not mask_dir.is_dir():
         raise InputError(f"The mask folder {mask_dir} given with --mask-dir does not exist.")
-    out_dir = ensure_writable_dir(out)
+    out_dir = ensure_writable_dir(out, "--out")
     scene = load_scene(project, images=images, out_dir=run_dir)
     with image_progress("export") as on_image:
         export_colmap_workspace(scene, run_dir, out_dir, min_conf=min_conf,

@@ -13,7 +13,16 @@ import typer
 
 from aacvp_cli.cli.console import console, make_progress, state
 from aacvp_cli.cli.errors import handle_errors
-from aacvp_cli.cli.options import DeviceOpt, ImagesOpt, ProjectArg, RunOpt, ThreadsOpt
+from aacvp_cli.cli.options import (
+    DeviceOpt,
+    ImagesOpt,
+    PlyOpt,
+    ProjectArg,
+    RunOpt,
+    ThreadsOpt,
+    WorkOpt,
+    renamed,
+)
 from aacvp_cli.config import FusionConfig
 from aacvp_cli.errors import InputError
 
@@ -22,10 +31,6 @@ FUSION = FusionConfig()
 
 log = logging.getLogger("aacvp_cli.cli.fuse")
 
-CloudOutOpt = Annotated[
-    Path | None,
-    typer.Option("--out", "-o", help="The .ply file to write (default: RUN/scene.ply)."),
-]
 MinConfOpt = Annotated[
     float, typer.Option("--min-conf", help="Pixels with a lower confidence are not used.")
 ]
@@ -68,9 +73,10 @@ def _summary(result) -> str:
 @handle_errors
 def fuse_command(
     project: ProjectArg = Path("."),
-    out: CloudOutOpt = None,
+    ply: PlyOpt = None,
     run: RunOpt = None,
     images: ImagesOpt = None,
+    work: WorkOpt = None,
     min_conf: MinConfOpt = FUSION.min_conf,
     min_texture: MinTextureOpt = FUSION.min_texture,
     max_color_diff: MaxColorDiffOpt = FUSION.max_color_diff,
@@ -105,7 +111,8 @@ def fuse_command(
                           min_views=min_views, num_neighbours=num_neighbours, voxel=voxel,
                           mask_dir=None if mask_dir is None else str(mask_dir),
                           filtered_depth=filtered_depth, preview=preview)
-    result = _fuse(project, out, run, images, config, device, threads)
+    run = renamed(run, work, "--run", "--work")
+    result = _fuse(project, ply, run, images, config, device, threads)
     if not state.quiet:
         console.print(_summary(result), highlight=False, soft_wrap=True)
         if result.preview is not None:
@@ -143,8 +150,8 @@ def _fuse(project: Path, out: Path | None, run: Path | None, images: Path | None
 @handle_errors
 def mesh_command(
     cloud: Annotated[Path, typer.Argument(help="The fused cloud (.ply with normals).")],
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="The mesh .ply to write "
-                   "(default: CLOUD_mesh.ply beside the cloud).")] = None,
+    ply: Annotated[Path | None, typer.Option("--ply", "--out", "-o", help="The mesh .ply to "
+                   "write (default: CLOUD_mesh.ply beside the cloud).")] = None,
     depth: Annotated[int, typer.Option("--depth", help="Poisson octree depth (detail; memory "
                      "grows about 4x a level).")] = 9,
     trim: Annotated[float, typer.Option("--trim", help="Remove the vertices in this lowest "
@@ -157,9 +164,9 @@ def mesh_command(
 
     if not cloud.is_file():
         raise InputError(f"The cloud {cloud} does not exist; run `aacvp fuse` first.")
-    target = cloud_target(out if out is not None else cloud.with_name(f"{cloud.stem}_mesh.ply"))
+    target = cloud_target(ply if ply is not None else cloud.with_name(f"{cloud.stem}_mesh.ply"))
     if target.resolve() == cloud.resolve():
-        raise InputError(f"--out {target} would overwrite the input cloud; choose another path.")
+        raise InputError(f"--ply {target} would overwrite the input cloud; choose another path.")
     result = poisson_mesh(cloud, target, depth=depth, trim=trim,
                           threads=-1 if threads is None else threads)
     if not state.quiet:

@@ -18,9 +18,11 @@ ImagesOpt = Annotated[
     Path | None,
     typer.Option("--images", help="Folder of the images (default: PROJECT/images)."),
 ]
+#: The run folder, one name in every command (``--out`` stays an alias where it always named
+#: the folder: views, depth, reconstruct, adapt).
 OutOpt = Annotated[
     Path | None,
-    typer.Option("--out", "-o", help="Output folder (default: PROJECT/aacvp)."),
+    typer.Option("--run", "--out", "-o", help="Run folder (default: PROJECT/aacvp)."),
 ]
 RefOpt = Annotated[
     str | None,
@@ -77,6 +79,29 @@ OverwriteOpt = Annotated[
 ]
 RunOpt = Annotated[
     Path | None,
-    typer.Option("--run", "--work", help="aacvp output folder with depth/ and confidence/ "
-                 "(default: PROJECT/aacvp)."),
+    typer.Option("--run", help="Run folder with depth/ and confidence/ (default: PROJECT/aacvp)."),
 ]
+#: Old spelling of --run in fuse and export (kept, with a deprecation line).
+WorkOpt = Annotated[Path | None, typer.Option("--work", hidden=True)]
+#: The cloud (or mesh) file: ``--ply``, with ``--out`` kept as its alias (``aacvp fuse --out
+#: scene.ply`` is how the tool has always been shown).
+PlyOpt = Annotated[
+    Path | None,
+    typer.Option("--ply", "--out", "-o", help="The .ply file to write (default: RUN/scene.ply)."),
+]
+
+
+def renamed(new: Path | None, old: Path | None, new_name: str, old_name: str) -> Path | None:
+    """The value of an option that ``old_name`` used to spell: says so once on stderr when the
+    old spelling is used; ``InputError`` when both are given."""
+    from aacvp_cli.errors import InputError
+
+    if old is None:
+        return new
+    if new is not None:
+        raise InputError(f"Pass {new_name} only ({old_name} is its old name).")
+    from aacvp_cli.cli.console import console
+
+    console.print(f"[yellow]deprecated[/yellow]: {old_name} is now {new_name}; {old_name} "
+                  "will go in a later release.", highlight=False)
+    return old

@@ -179,10 +179,10 @@ def cloud_target(path: Path) -> Path:
     """Check an output ``.ply`` path: its folder must exist; ``InputError`` otherwise."""
     path = Path(path)
     if path.suffix.lower() != ".ply":
-        raise InputError(f"The output {path} must be a .ply file (e.g. --out scene.ply).")
+        raise InputError(f"The output {path} must be a .ply file (e.g. --ply scene.ply).")
     if not path.parent.is_dir():
         raise InputError(f"The folder {path.parent} of the output {path.name} does not exist; "
-                         "create it or choose another --out path.")
+                         "create it or choose another --ply path.")
     if path.is_dir():
         raise InputError(f"The output {path} is a folder; give a .ply file path.")
     return path

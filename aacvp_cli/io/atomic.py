@@ -52,10 +52,11 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def ensure_writable_dir(path: str | os.PathLike) -> Path:
+def ensure_writable_dir(path: str | os.PathLike, option: str = "--run") -> Path:
     """Create ``path`` if needed and check a file can be written in it.
 
-    Raises ``InputError`` (one sentence, suggesting ``--out``) when it cannot.
+    Raises ``InputError`` (one sentence, suggesting ``option``: the CLI option that names
+    the folder) when it cannot.
     """
     path = Path(path)
     try:
@@ -66,7 +67,7 @@ def ensure_writable_dir(path: str | os.PathLike) -> Path:
     except OSError as exc:
         reason = exc.strerror or type(exc).__name__
         raise InputError(
-            f"Cannot write to the output folder {path} ({reason}); pass --out DIR with a "
+            f"Cannot write to the output folder {path} ({reason}); pass {option} DIR with a "
             "writable folder."
         ) from exc
     return path

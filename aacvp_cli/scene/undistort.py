@@ -92,7 +92,7 @@ def undistorted_model(
     except OSError as exc:
         raise InputError(
             f"Cannot write the undistorted images into {target.parent}: "
-            f"{exc.strerror or exc}; pass --out DIR with a writable folder."
+            f"{exc.strerror or exc}; pass --run DIR with a writable folder."
         ) from exc
     _run_undistorter(model_dir, image_dir, tmp)
     if not (tmp / "sparse").is_dir():

@@ -23,7 +23,7 @@ def test_fuse_default_output_and_summary(gt, tmp_path):
 
 def test_fuse_out_run_voxel_and_mesh(gt, tmp_path):
     out = tmp_path / "cloud.ply"
-    result = run("fuse", gt.project, "--run", gt.out, "--out", out, "--voxel", 0.02,
+    result = run("fuse", gt.project, "--run", gt.out, "--ply", out, "--voxel", 0.02,
                  "--no-preview", "--device", "cpu")
     assert result.exit_code == 0, result.output
     assert out.is_file() and not (gt.out / "preview" / "cloud.png").exists()
@@ -33,20 +33,20 @@ def test_fuse_out_run_voxel_and_mesh(gt, tmp_path):
 
 
 def test_fuse_errors(gt, tmp_path):
-    assert_input_error(run("fuse", gt.project, "--out", tmp_path / "missing" / "scene.ply"),
-                       "does not exist", "--out")
-    assert_input_error(run("fuse", gt.project, "--out", tmp_path / "scene.txt"), ".ply")
+    assert_input_error(run("fuse", gt.project, "--ply", tmp_path / "missing" / "scene.ply"),
+                       "does not exist", "--ply")
+    assert_input_error(run("fuse", gt.project, "--ply", tmp_path / "scene.txt"), ".ply")
     assert_input_error(run("fuse", gt.project, "--run", tmp_path), "No depth/ folder",
                        "--run DIR")
-    assert_input_error(run("fuse", gt.project, "--out", tmp_path / "a.ply", "--min-conf", 3),
+    assert_input_error(run("fuse", gt.project, "--ply", tmp_path / "a.ply", "--min-conf", 3),
                        "--min-conf 3 removed every pixel", "try --min-conf")
-    assert_input_error(run("fuse", gt.project, "--out", tmp_path / "a.ply", "--max-depth-diff",
+    assert_input_error(run("fuse", gt.project, "--ply", tmp_path / "a.ply", "--max-depth-diff",
                            1e-9), "--max-depth-diff", "try")
     assert_input_error(run("fuse", gt.project, "--mask-dir", tmp_path / "nothing"),
                        "--mask-dir")
     assert_input_error(run("fuse", gt.project, "--device", "tpu"), "--device")
     assert_input_error(run("fuse", gt.project, "--min-texture", -1), "--min-texture")
-    assert_input_error(run("fuse", gt.project, "--out", tmp_path / "a.ply", "--min-texture",
+    assert_input_error(run("fuse", gt.project, "--ply", tmp_path / "a.ply", "--min-texture",
                            1e4), "--min-texture 10000 removed every pixel", "--min-texture 0")
     assert_input_error(run("fuse", gt.project, "--max-color-diff", 0), "--max-color-diff")
     assert not (tmp_path / "a.ply").exists()
@@ -54,8 +54,8 @@ def test_fuse_errors(gt, tmp_path):
 
 def test_fuse_photometric_check_drops_points(gt, tmp_path):
     project = shutil.copytree(gt.project, tmp_path / "project")
-    plain = run("fuse", project, "--out", tmp_path / "plain.ply", "--min-texture", 0)
-    checked = run("fuse", project, "--out", tmp_path / "checked.ply", "--max-color-diff", 5)
+    plain = run("fuse", project, "--ply", tmp_path / "plain.ply", "--min-texture", 0)
+    checked = run("fuse", project, "--ply", tmp_path / "checked.ply", "--max-color-diff", 5)
     assert plain.exit_code == checked.exit_code == 0, plain.output + checked.output
     assert 0 < len(read_ply(tmp_path / "checked.ply")) < len(read_ply(tmp_path / "plain.ply"))
 
@@ -72,8 +72,8 @@ def test_mesh_errors(tmp_path):
     assert_input_error(run("mesh", tmp_path / "none.ply"), "does not exist")
     cloud = tmp_path / "c.ply"
     write_ply(cloud, np.zeros((5, 3)))
-    assert_input_error(run("mesh", cloud, "--out", tmp_path / "no" / "m.ply"), "does not exist")
-    assert_input_error(run("mesh", cloud, "--out", cloud), "overwrite")
+    assert_input_error(run("mesh", cloud, "--ply", tmp_path / "no" / "m.ply"), "does not exist")
+    assert_input_error(run("mesh", cloud, "--ply", cloud), "overwrite")
     assert_input_error(run("mesh", cloud), "at least 100")
 
 
@@ -84,3 +84,15 @@ def test_export_colmap(gt, tmp_path):
     assert (tmp_path / "ws" / "sparse" / "cameras.bin").is_file()
     assert_input_error(run("export", "colmap", gt.project, "--run", tmp_path / "ws",
                            "--out", tmp_path / "ws2"), "No depth maps")
+
+
+def test_old_option_spellings_still_work(gt, tmp_path):
+    """fuse's --work (the run folder, now --run) with a deprecation line; --out, the cloud's
+    alias of --ply, silently."""
+    out = tmp_path / "old.ply"
+    result = run("fuse", gt.project, "--work", gt.out, "--out", out, "--no-preview")
+    assert result.exit_code == 0, result.output
+    assert out.is_file()
+    assert "--work is now --run" in result.stderr and "--out" not in result.stderr
+    assert_input_error(run("fuse", gt.project, "--run", gt.out, "--work", gt.out),
+                       "Pass --run only")

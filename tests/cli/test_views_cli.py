@@ -149,12 +149,12 @@ def test_unwritable_output_folder(project, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("a file, not a folder")
     assert_input_error(run("views", project, "--out", blocker / "out"),
-                       "Cannot write to the output folder", "--out")
+                       "Cannot write to the output folder", "--run DIR")
 
 
 def test_export_mvsnet(project, tmp_path):
     out = tmp_path / "mvs"
-    result = run("export", "mvsnet", project, "--out", out, "--work", tmp_path / "w",
+    result = run("export", "mvsnet", project, "--out", out, "--run", tmp_path / "w",
                  "--num-src", 2)
     assert result.exit_code == 0, result.output
     pairs = read_pair_txt(out / "pair.txt")
