@@ -1,7 +1,9 @@
-"""Step functions of the tool: depth maps of a project, fusion, and the whole reconstruction.
+"""Step functions of the tool: views, depth maps of a project, fusion, and the whole
+reconstruction.
 
 Each returns what it did and the paths it wrote; library code never reads CLI arguments.
 
+- :func:`views`: source views and depth ranges of every image into ``views.json``.
 - :func:`depth_maps`: per reference image depth, confidence and preview, ``views.json`` entries
   (with ``extra["processed"]``: the image grid and ``K`` the depth maps are in) and
   ``run.json``; resumable (see ``inference/outputs.py``).
@@ -90,6 +92,49 @@ def resolve_refs(scene: Scene, refs: Sequence[str | int] | None) -> list[int] | 
     Unknown names raise ``InputError`` with close matches; duplicates go, the order stays.
     """
     return None if refs is None else scene.require_views(refs)
+
+
+@dataclass
+class ViewsResult:
+    """What :func:`views` planned and wrote: the scene, one entry per reference (in
+    ``scene.views`` order), the ``views.json`` path, and the indices of the ``refs`` asked
+    about (None: all)."""
+
+    scene: Scene
+    entries: list
+    path: Path
+    shown: list[int] | None = None
+
+
+def views(project: Path, images: Path | None = None, out: Path | None = None,
+          num_src: int | None = None, depth_range: tuple[float, float] | None = None,
+          refs: Sequence[str] | None = None) -> ViewsResult:
+    """Source views and depth range of every registered image, written to ``views.json``.
+
+    Entries a later stage added to an earlier ``views.json`` (the processed grid) are kept
+    while they are still valid; an unreadable or foreign file is replaced. ``refs`` (ids or
+    names) are resolved before anything is written.
+    """
+    from aacvp_cli.io.layout import OutputLayout
+    from aacvp_cli.io.views_json import keep_extra, read_views_json, write_views_json
+    from aacvp_cli.scene.plan import plan_references, views_file
+
+    num_src = InferenceConfig().num_src if num_src is None else num_src
+    if num_src < 1:
+        raise InputError(f"--num-src must be at least 1 (got {num_src}).")
+    scene, out_dir = open_project(project, images, out, check_images=True)
+    shown = resolve_refs(scene, refs)
+    entries = plan_references(scene, num_src=num_src, depth_range=depth_range)
+    target = OutputLayout(out_dir).views_json
+    if target.is_file():
+        try:
+            previous = read_views_json(target)
+        except InputError:
+            previous = None
+        keep_extra(entries, previous)
+    write_views_json(target, views_file(scene, entries, num_src))
+    log.info("Wrote %s (%d references).", target, len(entries))
+    return ViewsResult(scene, entries, target, shown)
 
 
 def _header(config: InferenceConfig, weights: Path, model, device, levels: int) -> dict:

@@ -7,7 +7,8 @@ chosen projects, every image unless ``--refs-per-project`` limits it (spread ref
 Extra ``reconstruct`` options (``--levels 3`` say) go after ``--``. Prints a Markdown table.
 
     python benchmarks/eval_weights.py W1.pt [W2.pt ...] --projects temple_ring dino_sparse_ring \
-        [--data ../shared/data] [--synth-scenes 4] [--refs-per-project fox_opencv=10] [-- ...]
+        [--data ../shared/data] [--synth-scenes 4] [--synth-family clutter|object] \
+        [--refs-per-project fox_opencv=10] [-- ...]
 """
 
 from __future__ import annotations
@@ -58,18 +59,22 @@ def main() -> None:
     parser.add_argument("--projects", nargs="*", default=[])
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--synth-scenes", type=int, default=4)
+    parser.add_argument("--synth-family", default="clutter", choices=("clutter", "object"),
+                        help="which family of held-out synthetic scenes (aacvp synth --family)")
     parser.add_argument("--refs-per-project", nargs="*", default=[],
                         help="NAME=COUNT: spread references of that project only")
     parser.add_argument("--work", type=Path, default=REPO / "work_out" / "eval_weights")
     args = parser.parse_args(argv)
     limits = dict(item.split("=") for item in args.refs_per_project)
-    synth = args.work / "synth"
+    family = args.synth_family
+    synth = args.work / ("synth" if family == "clutter" else f"synth_{family}")
     last = synth / f"scene_{args.synth_scenes - 1:04d}" / "synth.json"
     if args.synth_scenes and not last.exists():
         cli("synth", synth, "--scenes", args.synth_scenes, "--views", 8, "--size", "640x480",
-            "--seed", 2_000_000)
+            "--seed", 2_000_000, "--family", family)
     scenes = sorted(p for p in synth.glob("scene_*") if p.is_dir())[: args.synth_scenes]
-    header = ["weights", "synthetic AbsRel", "synthetic within 1 %", "confidence gain"]
+    label = "synthetic" if family == "clutter" else f"synthetic {family}"
+    header = ["weights", f"{label} AbsRel", f"{label} within 1 %", "confidence gain"]
     header += [f"{p} within 1 %" for p in args.projects]
     print(f"reconstruct options: {' '.join(extra) or 'defaults'}")
     print("| " + " | ".join(header) + " | seconds |")
@@ -80,7 +85,7 @@ def main() -> None:
         if scenes:
             sums, errors, confs = {"abs_rel": [], "within": []}, [], []
             for scene in scenes:
-                run = args.work / tag / scene.name
+                run = args.work / tag / synth.name / scene.name
                 cli("reconstruct", scene, "--out", run, "--no-fuse", "--weights", weights,
                     *extra)
                 report = json.loads(cli("eval", "depth", run, scene / "gt_depth", "--json"))

@@ -18,7 +18,6 @@ from aacvp_cli.cli.options import (
     ProjectArg,
     RefOpt,
 )
-from aacvp_cli.errors import InputError
 
 log = logging.getLogger("aacvp_cli.cli.views")
 
@@ -68,36 +67,14 @@ def register(app: typer.Typer) -> None:
         depth_range: DepthRangeOpt = None,
     ) -> None:
         """Pick source views and depth ranges for every image; write views.json."""
-        from aacvp_cli.config import InferenceConfig
-        from aacvp_cli.io.layout import OutputLayout
-        from aacvp_cli.io.views_json import (
-            ViewsFile,
-            keep_extra,
-            read_views_json,
-            views_to_json,
-            write_views_json,
-        )
-        from aacvp_cli.pipeline import open_project
-        from aacvp_cli.scene.plan import plan_references, views_file
+        from aacvp_cli.io.views_json import ViewsFile, views_to_json
+        from aacvp_cli.pipeline import views as plan_views
         from aacvp_cli.scene.registration import error_limit, reprojection_errors
 
-        scene, out_dir = open_project(project, images, out, check_images=True)
-        shown = None if ref is None else scene.require_view(ref)
-        if num_src is None:
-            num_src = InferenceConfig().num_src
-        if num_src < 1:
-            raise InputError(f"--num-src must be at least 1 (got {num_src}).")
-        entries = plan_references(scene, num_src=num_src, depth_range=depth_range)
-        target = OutputLayout(out_dir).views_json
-        if target.is_file():
-            try:
-                previous = read_views_json(target)
-            except InputError:
-                previous = None  # unreadable or foreign: replaced, as by the depth stage
-            keep_extra(entries, previous)
-        write_views_json(target, views_file(scene, entries, num_src))
-        log.info("Wrote %s (%d references).", target, len(entries))
-        chosen = entries if shown is None else [entries[shown]]
+        result = plan_views(project, images, out, num_src, depth_range,
+                            refs=None if ref is None else [ref])
+        scene, entries = result.scene, result.entries
+        chosen = entries if result.shown is None else [entries[i] for i in result.shown]
         if json_out:
             typer.echo(views_to_json(ViewsFile(references=chosen)), nl=False)
             return
