@@ -1,14 +1,36 @@
 #!/usr/bin/env bash
-# One short GPU session of the shipped-weights run (for the `device` tool): continue runs/v6
-# (the recipe of session 6: inverse-depth planes, plane-unit loss, level norms) on CUDA for
-# MINUTES (default 8), then copy the checkpoints to $OUT.
-# Carry runs/v6 and cache/synthetic with the working tree so the run resumes.
+# One short GPU session (for the `device` tool): fine-tune the shipped weights on CUDA for
+# MINUTES (default 8) with the current recipe (inverse-depth planes, plane-unit loss, level
+# norms, clutter + single-object synthetic scenes), then copy the checkpoints to $OUT.
+#
+# The training cache (1.1 GB) is too big to carry, so it is generated there first, on all of
+# that machine's cores (about 3 minutes for 1,538 scenes on 16 cores), before training starts.
 set -euo pipefail
 minutes=${1:-8}
+clutter=${CLUTTER_SCENES:-1138}
+objects=${OBJECT_SCENES:-400}
 python -m pip install -q -e . --no-deps
-aacvp -v train --device cuda --precision fp32 --out runs/v6 --cache cache/synthetic \
-    --iterations 20000 --batch-size 16 --levels 1 --views 3 --size 160x128 --scenes 1138 \
-    --val-every 250 --val-scenes 16 --checkpoint-minutes 2 --resume --max-minutes "$minutes" \
-    --keep-checkpoints
+python - "$clutter" "$objects" <<'EOF'
+import os, sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from aacvp_cli.training.train import fill_cache
+
+clutter, objects = int(sys.argv[1]), int(sys.argv[2])
+jobs = os.cpu_count() or 4
+cache = Path("cache/synthetic")
+work = [(range(k, clutter, jobs), "clutter") for k in range(jobs)]
+work += [(range(k, objects, jobs), "object") for k in range(jobs)]
+with ProcessPoolExecutor(jobs) as pool:
+    list(pool.map(fill_cache, [cache] * len(work), [list(s) for s, _ in work],
+                  [8] * len(work), [(160, 128)] * len(work), [f for _, f in work]))
+print(f"cache: {len(list(cache.glob('*.npz')))} scenes")
+EOF
+aacvp -v train --device cuda --precision fp32 --out runs/gpu --cache cache/synthetic \
+    --init aacvp_cli/weights/aacvp_synthetic.pt --iterations 20000 --lr 0.00025 \
+    --batch-size 16 --levels 1 --views 3 --size 160x128 --scenes "$clutter" \
+    --object-scenes "$objects" --val-every 250 --val-scenes 16 --checkpoint-minutes 2 \
+    --max-minutes "$minutes" --keep-checkpoints
 mkdir -p "${OUT:-out}"
-cp runs/v6/last.pt runs/v6/best.pt runs/v6/train_log.csv "${OUT:-out}/"
+cp runs/gpu/last.pt runs/gpu/best.pt runs/gpu/train_log.csv "${OUT:-out}/"
