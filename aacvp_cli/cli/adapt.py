@@ -17,7 +17,10 @@ from aacvp_cli.cli.options import (
     ThreadsOpt,
     WeightsOpt,
 )
+from aacvp_cli.training.config import AdaptConfig
 
+#: The defaults of every adapt option (the CLI never restates them).
+ADAPT = AdaptConfig()
 ProjectArg = Annotated[Path, typer.Argument(help="COLMAP project (default: the current folder).")]
 MinutesOpt = Annotated[float, typer.Option("--minutes", min=0.01,
                                            help="Time budget of the fine-tuning.")]
@@ -25,13 +28,14 @@ MinutesOpt = Annotated[float, typer.Option("--minutes", min=0.01,
 
 def run_adapt(project: Path, out: Path | None, images: Path | None, weights: Path | None,
               minutes: float, device: str = "auto", threads: int | None = None,
-              held_out: float = 0.1, photometric: float = 1.0, seed: int = 0):
+              held_out: float = ADAPT.held_out, photometric: float = ADAPT.photometric,
+              seed: int = ADAPT.seed, resume: bool = False):
     """Adapt under a progress bar and print before/after; returns the ``AdaptResult``."""
     import torch
 
     from aacvp_cli.inference.engine import resolve_device
     from aacvp_cli.pipeline import output_dir, resolve_weights
-    from aacvp_cli.training.adapt import AdaptConfig, adapt, prepare_project
+    from aacvp_cli.training.adapt import adapt, prepare_project
 
     if threads:
         torch.set_num_threads(threads)
@@ -49,7 +53,7 @@ def run_adapt(project: Path, out: Path | None, images: Path | None, weights: Pat
                 f"{info['score']:.3f} (before {info['before']:.3f})"))
 
         result = adapt(project, out_dir, cfg, weights=weights, images=images, on_step=on_step,
-                       prepared=prepared)
+                       prepared=prepared, resume=resume)
     verdict = ("[green]kept[/green]: " + str(result.path)) if result.kept else (
         "[yellow]not kept[/yellow]: the held-out score did not improve; the original weights "
         "stay in use")
@@ -66,12 +70,17 @@ def adapt_command(
     out: OutOpt = None,
     images: ImagesOpt = None,
     weights: WeightsOpt = None,
-    minutes: MinutesOpt = 10.0,
+    minutes: MinutesOpt = ADAPT.minutes,
     held_out: Annotated[float, typer.Option(
         "--held-out", min=0.01, max=0.5,
-        help="Share of the sparse points kept out of training, to validate on.")] = 0.1,
-    photometric: PhotometricOpt = 1.0,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the held-out split.")] = 0,
+        help="Share of the sparse points kept out of training, to validate on.")
+    ] = ADAPT.held_out,
+    photometric: PhotometricOpt = ADAPT.photometric,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the held-out split.")
+                    ] = ADAPT.seed,
+    resume: Annotated[bool, typer.Option(
+        "--resume", help="Continue the adaptation saved in OUT (adapt_state.pt) until "
+        "--minutes in all.")] = False,
     device: DeviceOpt = "auto",
     threads: ThreadsOpt = None,
 ) -> None:
@@ -81,7 +90,7 @@ def adapt_command(
     and OUT/adapt.json; use it with --weights OUT/adapted.pt, or run reconstruct --adapt.
     """
     run_adapt(project, out, images, weights, minutes, device, threads, held_out, photometric,
-              seed)
+              seed, resume)
 
 
 def register(app: typer.Typer) -> None:

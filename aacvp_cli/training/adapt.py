@@ -12,6 +12,9 @@
    fixed set of references (at the cache resolution, the full views and their best sources):
    the share within 1 % relative depth. The best state is kept; ``adapted.pt`` is written
    only when it beats the score before training, and the record says so either way.
+5. At each validation and on Ctrl-C the whole state (weights, optimizer, random stream, best
+   state, history, time spent) goes to ``adapt_state.pt``; ``resume=True`` continues from it
+   until the time spent in all runs reaches ``minutes``.
 
 Convention: COLMAP pixels throughout (see ``data.sparse_projects``).
 """
@@ -43,6 +46,7 @@ from aacvp_cli.network.checkpoint import (
     save_checkpoint,
 )
 from aacvp_cli.network.fast_inference import resolve_precision
+from aacvp_cli.training.config import AdaptConfig
 from aacvp_cli.training.photometric import self_supervised_loss
 from aacvp_cli.training.train import TrainConfig, collate, run_batch
 
@@ -51,26 +55,8 @@ log = logging.getLogger(__name__)
 MIN_HELD_OUT = 100
 #: References scored at each validation (evenly spread over the project).
 VALIDATION_REFERENCES = 12
-
-
-@dataclass(frozen=True)
-class AdaptConfig:
-    """minutes: time budget of the fine-tuning; held_out: share of points kept for validation;
-    size: (W, H) of the training crops; photometric / smoothness: loss weights (0: off);
-    val_every: steps between validations."""
-
-    minutes: float = 10.0
-    held_out: float = 0.1
-    seed: int = 0
-    lr: float = 1e-4
-    batch_size: int = 2
-    size: tuple[int, int] = (160, 128)
-    views: int = 3
-    photometric: float = 1.0
-    smoothness: float = 1e-3
-    val_every: int = 50
-    precision: str = "auto"
-    device: str = "cpu"
+#: The resumable state of an adaptation, in its output folder.
+STATE_NAME = "adapt_state.pt"
 
 
 @dataclass
@@ -158,15 +144,49 @@ def prepare_project(project: Path, work: Path, cfg: AdaptConfig,
     return arrays, refs, int(held.sum())
 
 
+def _save_state(path: Path, state: dict) -> None:
+    from aacvp_cli.io.atomic import atomic_open
+
+    with atomic_open(path, "wb") as handle:
+        torch.save(state, handle)
+
+
+def _settings(cfg: AdaptConfig) -> dict:
+    """What must match for a saved adaptation to be continued (not the budget or device)."""
+    return json.loads(json.dumps({k: v for k, v in asdict(cfg).items()
+                                  if k not in ("minutes", "device")}))
+
+
+def _load_state(path: Path, weights_sha: str, cfg: AdaptConfig) -> dict | None:
+    """The saved state of an earlier run in the same folder, or None when there is none;
+    ``InputError`` when it was adapted from other weights or with other settings."""
+    if not path.is_file():
+        return None
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file means: start afresh
+        raise InputError(f"The saved adaptation {path} cannot be read ({exc}); delete it or "
+                         "run without --resume.") from None
+    if state.get("weights_sha256") != weights_sha:
+        raise InputError(f"The saved adaptation in {path.parent} started from other weights; "
+                         "pass the same --weights or run without --resume.")
+    if state.get("settings") != _settings(cfg):
+        raise InputError(f"The saved adaptation in {path.parent} used other settings "
+                         "(--held-out, --photometric, --seed, ...); run without --resume.")
+    return state
+
+
 def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None = None,
           images: Path | None = None, on_step: Callable[[dict], None] | None = None,
-          prepared: tuple[dict, list[int], int] | None = None) -> AdaptResult:
+          prepared: tuple[dict, list[int], int] | None = None,
+          resume: bool = False) -> AdaptResult:
     """Fine-tune ``weights`` (default: the shipped file) on ``project``; see the module.
 
     ``prepared``: what :func:`prepare_project` returned, when already called (it raises the
     input errors, so a caller can run it before showing progress).
     Writes ``out_dir/adapted.pt`` (when the held-out score improved) and ``out_dir/adapt.json``.
-    Ctrl-C stops the fine-tuning early and keeps the best state so far.
+    Ctrl-C stops the fine-tuning early and keeps the best state so far; ``resume`` continues
+    the run saved in ``out_dir`` (``adapt_state.pt``) up to ``cfg.minutes`` in all.
     """
     weights = Path(weights) if weights is not None else DEFAULT_WEIGHTS
     out_dir = Path(out_dir)
@@ -177,15 +197,38 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
     model.amp_dtype = resolve_precision(cfg.precision, cfg.device)
     train_cfg = TrainConfig(out_dir=out_dir, cache_dir=out_dir, levels=1, num_views=cfg.views,
                             size=cfg.size, network=model.config)
-    before = held_out_score(model, arrays, refs)
-    best_score, best_state = before, copy.deepcopy(model.state_dict())
-    history = [{"iteration": 0, "held_out_within_1pct": before}]
+    weights_sha = file_sha256(weights)
+    state_path = out_dir / STATE_NAME
+    saved = _load_state(state_path, weights_sha, cfg) if resume else None
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
+    if saved is None:
+        before = held_out_score(model, arrays, refs)
+        best_score, best_state = before, copy.deepcopy(model.state_dict())
+        history = [{"iteration": 0, "held_out_within_1pct": before}]
+        iteration, spent = 0, 0.0
+    else:
+        model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        rng.bit_generator.state = saved["rng"]
+        before, best_score, best_state = saved["before"], saved["best_score"], saved["best_state"]
+        history, iteration, spent = saved["history"], saved["iteration"], saved["seconds"]
+        log.info("resuming the adaptation in %s at iteration %d (%.1f of %.1f minutes spent)",
+                 out_dir, iteration, spent / 60, cfg.minutes)
     sample_cfg = SampleConfig(cfg.views, cfg.size, scale_jitter=1.25, colour_jitter=False)
     model.train()
     _freeze_batchnorm(model)
-    start, iteration, score = time.monotonic(), 0, before
+    start = time.monotonic() - spent
+    score = history[-1]["held_out_within_1pct"]
+    settings = _settings(cfg)
+
+    def save_state() -> None:
+        _save_state(state_path, {
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "rng": rng.bit_generator.state, "before": before, "best_score": best_score,
+            "best_state": best_state, "history": history, "iteration": iteration,
+            "seconds": time.monotonic() - start, "weights_sha256": weights_sha,
+            "settings": settings})
 
     def validate() -> float:
         """Score the held-out points now, record it, keep the state when it is the best."""
@@ -213,16 +256,20 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
                     "before": before, "elapsed": time.monotonic() - start}
             if iteration % cfg.val_every == 0:
                 score = info["score"] = validate()
+                save_state()
             if on_step is not None:
                 on_step(info)
     except KeyboardInterrupt:
-        log.warning("adapt interrupted at iteration %d: keeping the best state so far", iteration)
-    if iteration % cfg.val_every:
+        log.warning("adapt interrupted at iteration %d: keeping the best state so far "
+                    "(--resume continues it)", iteration)
+        save_state()
+    if iteration % cfg.val_every or history[-1]["iteration"] != iteration:
         validate()
+        save_state()
     kept = best_score > before
     result = AdaptResult(
         project=str(Path(project).resolve()), weights=str(weights),
-        weights_sha256=file_sha256(weights), before=before, after=best_score, kept=kept,
+        weights_sha256=weights_sha, before=before, after=best_score, kept=kept,
         iterations=iteration, minutes=(time.monotonic() - start) / 60,
         held_out_points=held_points,
         validation_references=[str(arrays["names"][i]) for i in refs], history=history,

@@ -61,3 +61,23 @@ class TrainConfig:
         data["out_dir"], data["cache_dir"] = str(self.out_dir), str(self.cache_dir)
         data["init_weights"] = str(self.init_weights) if self.init_weights else None
         return json.dumps(data, indent=2)
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """minutes: time budget of the fine-tuning; held_out: share of points kept for validation;
+    size: (W, H) of the training crops; photometric / smoothness: loss weights (0: off);
+    val_every: steps between validations."""
+
+    minutes: float = 10.0
+    held_out: float = 0.1
+    seed: int = 0
+    lr: float = 1e-4
+    batch_size: int = 2
+    size: tuple[int, int] = (160, 128)
+    views: int = 3
+    photometric: float = 1.0
+    smoothness: float = 1e-3
+    val_every: int = 50
+    precision: str = "auto"
+    device: str = "cpu"

@@ -59,3 +59,22 @@ def test_too_few_points_to_hold_out_is_an_input_error(project, weights, tmp_path
     result = run("adapt", str(project), "--weights", str(weights), "--minutes", "0.01",
                  "--held-out", "0.05", "--out", str(tmp_path / "run"))
     assert_input_error(result, "too few to hold out")
+
+
+def test_an_interrupted_adaptation_resumes_where_it_stopped(project, weights, tmp_path):
+    out = tmp_path / "run"
+
+    def stop_at_three(info):
+        if info["iteration"] == 3:
+            raise KeyboardInterrupt
+
+    first = adapt(project, out, _cfg(minutes=5.0), weights=weights, on_step=stop_at_three)
+    assert first.iterations == 3 and (out / adapt_module.STATE_NAME).is_file()
+    seen = []
+    resumed = adapt(project, out, _cfg(minutes=5.0), weights=weights, resume=True,
+                    on_step=lambda info: seen.append(info["iteration"]) or (
+                        info["iteration"] == 6 and stop_at_three({"iteration": 3})))
+    assert seen[0] == 4 and resumed.iterations == 6 and resumed.before == first.before
+    assert [h["iteration"] for h in resumed.history][:2] == [0, 2]
+    with pytest.raises(Exception, match="other settings"):
+        adapt(project, out, _cfg(minutes=5.0, seed=3), weights=weights, resume=True)
