@@ -200,13 +200,15 @@ def depth_maps(
     weights: Path | None = None,
     overwrite: bool = False,
     on_progress: Callable[[ProgressEvent], None] | None = None,
+    cluster=None,
 ) -> RunSummary:
     """Depth maps of ``refs`` (indices into ``scene.views``; None: every image) into ``out_dir``.
 
     Failed references are in the summary (and ``run.json``), not raised; problems of the
     whole run (weights, device, options, a scene without points, every image unreadable)
     raise ``InputError``. Load ``scene`` with ``check_images=False`` so that one unreadable
-    image fails alone (image files are checked here).
+    image fails alone (image files are checked here). ``cluster``: a
+    :class:`aacvp_cli.distributed.ray_depth.RayOptions` runs the references on Ray workers.
     """
     from aacvp_cli.inference.engine import peak_device_mb, peak_rss_mb, precision_name
     from aacvp_cli.inference.runner import DepthRunner
@@ -224,9 +226,14 @@ def depth_maps(
         progress(ProgressEvent("failed", name, message=message))
     started = time.perf_counter()
     try:
-        work = DepthRunner(ctx, progress)
-        work.bad_images.update(bad_images)
-        work.run(plan.indices, plan.entries, overwrite, summary)
+        if cluster is not None:
+            from aacvp_cli.distributed.ray_depth import run_on_ray
+
+            run_on_ray(ctx, plan, bad_images, cluster, overwrite, summary, progress)
+        else:
+            work = DepthRunner(ctx, progress)
+            work.bad_images.update(bad_images)
+            work.run(plan.indices, plan.entries, overwrite, summary)
     finally:
         summary.peak_rss_mb = peak_rss_mb()
         summary.peak_device_mb = peak_device_mb(ctx.device)
@@ -240,6 +247,7 @@ def _summary_dict(summary: RunSummary, seconds: float) -> dict[str, Any]:
             "mean_seconds_per_view": summary.mean_seconds,
             "peak_rss_mb": round(summary.peak_rss_mb, 1),
             "peak_device_mb": summary.peak_device_mb, "feature_cache": summary.features,
+            **({"cluster": summary.cluster} if summary.cluster else {}),
             "finished": datetime.now(timezone.utc).isoformat()}
 
 
@@ -287,6 +295,7 @@ def reconstruct(
     fuse_cloud: bool = True,
     fusion_config=None,
     on_progress: Callable[[ProgressEvent], None] | None = None,
+    cluster=None,
 ) -> ReconstructResult:
     """Depth maps of every image (or of ``refs``: ids or names) of ``project``, then fusion.
 
@@ -295,7 +304,8 @@ def reconstruct(
     resolve_weights(weights)
     scene, out_dir = open_project(project, images, out)
     indices = resolve_refs(scene, refs)
-    summary = depth_maps(scene, out_dir, indices, config, weights, overwrite, on_progress)
+    summary = depth_maps(scene, out_dir, indices, config, weights, overwrite, on_progress,
+                         cluster)
     result = ReconstructResult(summary)
     if fuse_cloud and (summary.done or summary.skipped):
         names = None if indices is None else [scene.views[i].name for i in indices]

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 
 from aacvp_cli.cli.console import console, make_progress
 from aacvp_cli.cli.errors import EXIT_FAILURE, handle_errors
@@ -96,7 +97,8 @@ class ProgressView:
         if event.kind == "done":
             self.seconds.append(event.seconds)
         if event.kind == "failed" and self.echo_failures:
-            console.print(f"[red]failed[/red] {event.name}: {event.message}", highlight=False)
+            console.print(f"[red]failed[/red] {escape(event.name)}: {escape(event.message)}",
+                          highlight=False)
         mean = f"{sum(self.seconds) / len(self.seconds):.2f} s/view" if self.seconds else ""
         status = {"done": "", "skipped": "skipped ", "failed": "FAILED "}[event.kind]
         self.progress.update(self.task, advance=1,
@@ -104,8 +106,9 @@ class ProgressView:
 
 
 def run_depth_stage(project, images, out, refs, config, weights, overwrite, echo=True,
-                    transient=False):
-    """Load the project, resolve ``refs`` and run the depth stage under a progress bar."""
+                    transient=False, cluster=None):
+    """Load the project, resolve ``refs`` and run the depth stage under a progress bar
+    (on Ray workers with ``cluster``)."""
     from aacvp_cli.pipeline import depth_maps, open_project, resolve_refs, resolve_weights
 
     resolve_weights(weights)
@@ -113,7 +116,7 @@ def run_depth_stage(project, images, out, refs, config, weights, overwrite, echo
     indices = resolve_refs(scene, refs)
     with make_progress(transient=transient) as progress:
         summary = depth_maps(scene, out_dir, indices, config, weights, overwrite,
-                             ProgressView(progress, "depth", echo))
+                             ProgressView(progress, "depth", echo), cluster=cluster)
     return scene, summary
 
 
@@ -214,6 +217,20 @@ def reconstruct_command(
     adapt: Annotated[float | None, typer.Option(
         "--adapt", min=0.01, help="First fine-tune the network on this project for this many "
         "minutes (aacvp adapt); its weights are used when they validate better.")] = None,
+    ray: Annotated[bool, typer.Option(
+        "--ray", help="Run the depth maps on Ray workers (a local Ray, or --ray-address); "
+        "needs pip install 'aacvp[ray]'.")] = False,
+    ray_address: Annotated[str | None, typer.Option(
+        "--ray-address", help="Join this Ray cluster (auto or ray://host:port) instead of "
+        "starting a local one; implies --ray.")] = None,
+    workers: Annotated[int | None, typer.Option(
+        "--workers", min=1, help="Ray workers (default: the cluster's CPUs / "
+        "--cpus-per-worker, or its GPUs / --gpus-per-worker).")] = None,
+    cpus_per_worker: Annotated[float, typer.Option(
+        "--cpus-per-worker", min=0.01, help="CPUs (and torch threads) of each Ray worker.")
+    ] = 1.0,
+    gpus_per_worker: Annotated[float, typer.Option(
+        "--gpus-per-worker", min=0.0, help="GPUs of each Ray worker (0: CPU workers).")] = 0.0,
 ) -> None:
     """Depth maps of every registered image (or --refs), then the fused cloud (scene.ply).
 
@@ -228,8 +245,14 @@ def reconstruct_command(
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
                           max_memory=max_memory, precision=precision, device=device,
                           threads=threads, depth_range=depth_range)
+    cluster = None
+    if ray or ray_address is not None:
+        from aacvp_cli.distributed.ray_depth import RayOptions, require_ray
+
+        require_ray()
+        cluster = RayOptions(ray_address, workers, cpus_per_worker, gpus_per_worker)
     scene, summary = run_depth_stage(project, images, out, split_refs(refs), config, weights,
-                                     overwrite)
+                                     overwrite, cluster=cluster)
     print_summary(summary)
     if not no_fuse and (summary.done or summary.skipped):
         _fuse_stage(project, images, summary, scene, split_refs(refs))
@@ -250,5 +273,6 @@ def _fuse_stage(project, images, summary, scene, refs) -> None:
 
         result = fuse(project, summary.out_dir, images=images, refs=names, scene=scene,
                       device=fusion_device(summary.device), on_progress=on_progress)
-    console.print(f"[bold]cloud[/bold]: {result.cloud} ({result.num_points:,} points)",
+    console.print(f"[bold]cloud[/bold]: {escape(str(result.cloud))} "
+                  f"({result.num_points:,} points)",
                   highlight=False)

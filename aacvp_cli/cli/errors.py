@@ -7,6 +7,7 @@ from collections.abc import Callable
 from typing import Any
 
 import typer
+from rich.markup import escape
 
 from aacvp_cli.cli.console import console, state
 from aacvp_cli.errors import AacvpError, InputError
@@ -29,7 +30,7 @@ def handle_errors(func: Callable[..., Any]) -> Callable[..., Any]:
         except InputError as exc:
             if state.debug:
                 raise
-            console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+            console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
             raise typer.Exit(EXIT_INPUT) from None
         except KeyboardInterrupt:
             if state.debug:
@@ -41,13 +42,14 @@ def handle_errors(func: Callable[..., Any]) -> Callable[..., Any]:
         except AacvpError as exc:
             if state.debug:
                 raise
-            console.print(f"[red]failed:[/red] {exc}", highlight=False, soft_wrap=True)
+            console.print(f"[red]failed:[/red] {escape(str(exc))}", highlight=False,
+                          soft_wrap=True)
             raise typer.Exit(EXIT_FAILURE) from None
         except Exception as exc:  # noqa: BLE001 - the last line of defence for users
             if state.debug:
                 raise
             console.print(
-                f"[red]internal error:[/red] {type(exc).__name__}: {exc} "
+                f"[red]internal error:[/red] {type(exc).__name__}: {escape(str(exc))} "
                 "(rerun with --debug for the traceback)",
                 highlight=False,
                 soft_wrap=True,

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 
 from aacvp_cli.cli.console import console, make_progress, state
 from aacvp_cli.cli.errors import handle_errors
@@ -65,7 +66,7 @@ def _summary(result) -> str:
     low, high = result.bbox
     box = " - ".join("(" + " ".join(f"{v:.4g}" for v in corner) + ")" for corner in (low, high))
     rate = result.input_pixels / max(result.seconds, 1e-9) / 1e6
-    return (f"[bold]{result.cloud}[/bold]: {result.num_points:,} points from "
+    return (f"[bold]{escape(str(result.cloud))}[/bold]: {result.num_points:,} points from "
             f"{len(result.fused)} images, bbox {box}; {result.seconds:.1f} s "
             f"({rate:.1f} M input pixels/s)")
 
@@ -116,7 +117,7 @@ def fuse_command(
     if not state.quiet:
         console.print(_summary(result), highlight=False, soft_wrap=True)
         if result.preview is not None:
-            console.print(f"preview: {result.preview}", highlight=False)
+            console.print(f"preview: {escape(str(result.preview))}", highlight=False)
 
 
 def _fuse(project: Path, out: Path | None, run: Path | None, images: Path | None, config,
@@ -170,7 +171,7 @@ def mesh_command(
     result = poisson_mesh(cloud, target, depth=depth, trim=trim,
                           threads=-1 if threads is None else threads)
     if not state.quiet:
-        console.print(f"[bold]{result.path}[/bold]: {result.vertices:,} vertices, "
+        console.print(f"[bold]{escape(str(result.path))}[/bold]: {result.vertices:,} vertices, "
                       f"{result.triangles:,} triangles ({result.removed:,} low-density "
                       "vertices trimmed)", highlight=False)
 

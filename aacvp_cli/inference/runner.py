@@ -73,6 +73,7 @@ class RunSummary:
     precision: str = "fp32"
     levels: int = 0
     features: dict = field(default_factory=dict)  # feature cache: computed, reused, peak MB
+    cluster: dict = field(default_factory=dict)  # with --ray: address, workers, chunks
 
     @property
     def mean_seconds(self) -> float | None:
