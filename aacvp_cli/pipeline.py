@@ -253,12 +253,15 @@ def _summary_dict(summary: RunSummary, seconds: float) -> dict[str, Any]:
 
 def fuse(project: Path, out_dir: Path, config=None, *, images: Path | None = None,
          refs: Sequence[str] | None = None, device: str = "cpu", scene: Scene | None = None,
-         on_progress: Callable[[int, int, str], None] | None = None, cloud: Path | None = None):
+         on_progress: Callable[[int, int, str], None] | None = None, cloud: Path | None = None,
+         cluster=None):
     """Fuse the depth maps in ``out_dir`` into a cloud (default ``scene.ply``) with the fusion
     stage's ``run_fusion``; returns its ``FusionResult`` (``.cloud`` is the path).
 
     ``config`` is a ``FusionConfig`` (default: its defaults); ``scene`` skips reloading the
-    project. Imported lazily, so the depth stage works without the fusion stage.
+    project. ``cluster`` (``RayOptions``): fuse by clusters of images on Ray
+    (:mod:`aacvp_cli.fusion.clusters`; every reference, ``refs`` must be None).
+    Imported lazily, so the depth stage works without the fusion stage.
     """
     try:
         from aacvp_cli.config import FusionConfig
@@ -266,6 +269,15 @@ def fuse(project: Path, out_dir: Path, config=None, *, images: Path | None = Non
     except ImportError as exc:
         raise AacvpError("Fusion is not available in this installation (aacvp_cli.fusion is "
                          "missing); the depth maps are done, rerun with --no-fuse.") from exc
+    if cluster is not None:
+        from aacvp_cli.distributed.ray_fusion import fuse_on_ray
+
+        if refs is not None:
+            raise InputError("Fusion on Ray fuses every image; leave out --refs (or fuse "
+                             "without --ray).")
+        return fuse_on_ray(Path(project), Path(out_dir), config or FusionConfig(), cluster,
+                           images=images, device=device, cloud=cloud, scene=scene,
+                           references=None if scene is None else len(scene.views))
     return run_fusion(Path(project), Path(out_dir), config or FusionConfig(), images=images,
                       refs=None if refs is None else list(refs), device=device,
                       on_progress=on_progress, cloud=cloud, scene=scene)

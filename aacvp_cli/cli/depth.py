@@ -15,8 +15,10 @@ from rich.markup import escape
 from aacvp_cli.cli.console import console, make_progress
 from aacvp_cli.cli.errors import EXIT_FAILURE, handle_errors
 from aacvp_cli.cli.options import (
+    CpusPerWorkerOpt,
     DepthRangeOpt,
     DeviceOpt,
+    GpusPerWorkerOpt,
     ImagesOpt,
     LevelsOpt,
     MaxMemoryOpt,
@@ -27,9 +29,13 @@ from aacvp_cli.cli.options import (
     PrecisionOpt,
     PresetOpt,
     ProjectArg,
+    RayAddressOpt,
+    RayOpt,
     ThreadsOpt,
     TileOpt,
     WeightsOpt,
+    WorkersOpt,
+    ray_options,
 )
 from aacvp_cli.errors import InputError
 
@@ -217,20 +223,11 @@ def reconstruct_command(
     adapt: Annotated[float | None, typer.Option(
         "--adapt", min=0.01, help="First fine-tune the network on this project for this many "
         "minutes (aacvp adapt); its weights are used when they validate better.")] = None,
-    ray: Annotated[bool, typer.Option(
-        "--ray", help="Run the depth maps on Ray workers (a local Ray, or --ray-address); "
-        "needs pip install 'aacvp[ray]'.")] = False,
-    ray_address: Annotated[str | None, typer.Option(
-        "--ray-address", help="Join this Ray cluster (auto or ray://host:port) instead of "
-        "starting a local one; implies --ray.")] = None,
-    workers: Annotated[int | None, typer.Option(
-        "--workers", min=1, help="Ray workers (default: the cluster's CPUs / "
-        "--cpus-per-worker, or its GPUs / --gpus-per-worker).")] = None,
-    cpus_per_worker: Annotated[float, typer.Option(
-        "--cpus-per-worker", min=0.01, help="CPUs (and torch threads) of each Ray worker.")
-    ] = 1.0,
-    gpus_per_worker: Annotated[float, typer.Option(
-        "--gpus-per-worker", min=0.0, help="GPUs of each Ray worker (0: CPU workers).")] = 0.0,
+    ray: RayOpt = False,
+    ray_address: RayAddressOpt = None,
+    workers: WorkersOpt = None,
+    cpus_per_worker: CpusPerWorkerOpt = 1.0,
+    gpus_per_worker: GpusPerWorkerOpt = 0.0,
 ) -> None:
     """Depth maps of every registered image (or --refs), then the fused cloud (scene.ply).
 
@@ -245,22 +242,17 @@ def reconstruct_command(
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
                           max_memory=max_memory, precision=precision, device=device,
                           threads=threads, depth_range=depth_range)
-    cluster = None
-    if ray or ray_address is not None:
-        from aacvp_cli.distributed.ray_depth import RayOptions, require_ray
-
-        require_ray()
-        cluster = RayOptions(ray_address, workers, cpus_per_worker, gpus_per_worker)
+    cluster = ray_options(ray, ray_address, workers, cpus_per_worker, gpus_per_worker)
     scene, summary = run_depth_stage(project, images, out, split_refs(refs), config, weights,
                                      overwrite, cluster=cluster)
     print_summary(summary)
     if not no_fuse and (summary.done or summary.skipped):
-        _fuse_stage(project, images, summary, scene, split_refs(refs))
+        _fuse_stage(project, images, summary, scene, split_refs(refs), cluster)
     if summary.failed:
         raise typer.Exit(EXIT_FAILURE)
 
 
-def _fuse_stage(project, images, summary, scene, refs) -> None:
+def _fuse_stage(project, images, summary, scene, refs, cluster=None) -> None:
     from aacvp_cli.pipeline import fuse, fusion_device, resolve_refs
 
     indices = resolve_refs(scene, refs)
@@ -272,7 +264,8 @@ def _fuse_stage(project, images, summary, scene, refs) -> None:
             progress.update(task, completed=done, total=total, status=name)
 
         result = fuse(project, summary.out_dir, images=images, refs=names, scene=scene,
-                      device=fusion_device(summary.device), on_progress=on_progress)
+                      device=fusion_device(summary.device), on_progress=on_progress,
+                      cluster=cluster)
     console.print(f"[bold]cloud[/bold]: {escape(str(result.cloud))} "
                   f"({result.num_points:,} points)",
                   highlight=False)

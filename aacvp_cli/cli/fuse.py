@@ -15,13 +15,18 @@ from rich.markup import escape
 from aacvp_cli.cli.console import console, make_progress, state
 from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import (
+    CpusPerWorkerOpt,
     DeviceOpt,
     ImagesOpt,
     PlyOpt,
     ProjectArg,
+    RayAddressOpt,
+    RayOpt,
     RunOpt,
     ThreadsOpt,
+    WorkersOpt,
     WorkOpt,
+    ray_options,
     renamed,
 )
 from aacvp_cli.config import FusionConfig
@@ -100,6 +105,10 @@ def fuse_command(
                        "RUN/preview/<cloud>.png from the first camera.")] = FUSION.preview,
     device: DeviceOpt = "auto",
     threads: ThreadsOpt = None,
+    ray: RayOpt = False,
+    ray_address: RayAddressOpt = None,
+    workers: WorkersOpt = None,
+    cpus_per_worker: CpusPerWorkerOpt = 1.0,
 ) -> None:
     """Fuse the depth maps in RUN/depth/ into one coloured point cloud (PLY, as COLMAP's).
 
@@ -113,7 +122,8 @@ def fuse_command(
                           mask_dir=None if mask_dir is None else str(mask_dir),
                           filtered_depth=filtered_depth, preview=preview)
     run = renamed(run, work, "--run", "--work")
-    result = _fuse(project, ply, run, images, config, device, threads)
+    cluster = ray_options(ray, ray_address, workers, cpus_per_worker, 0.0)
+    result = _fuse(project, ply, run, images, config, device, threads, cluster)
     if not state.quiet:
         console.print(_summary(result), highlight=False, soft_wrap=True)
         if result.preview is not None:
@@ -121,7 +131,7 @@ def fuse_command(
 
 
 def _fuse(project: Path, out: Path | None, run: Path | None, images: Path | None, config,
-          device: str, threads: int | None):
+          device: str, threads: int | None, cluster=None):
     """Check the folders, then run the fusion stage under a progress bar."""
     from aacvp_cli.fusion.fuse import cloud_target, run_fusion
     from aacvp_cli.inference.engine import set_threads
@@ -144,6 +154,11 @@ def _fuse(project: Path, out: Path | None, run: Path | None, images: Path | None
         def on_progress(done: int, total: int, name: str) -> None:
             progress.update(task, completed=done, total=total, status=name)
 
+        if cluster is not None:
+            from aacvp_cli.pipeline import fuse
+
+            return fuse(project, run_dir, config, images=images, device=fusion_device(device),
+                        cloud=target, cluster=cluster)
         return run_fusion(project, run_dir, config, images=images,
                           device=fusion_device(device), on_progress=on_progress, cloud=target)
 

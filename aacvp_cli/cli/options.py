@@ -105,3 +105,30 @@ def renamed(new: Path | None, old: Path | None, new_name: str, old_name: str) ->
     console.print(f"[yellow]deprecated[/yellow]: {old_name} is now {new_name}; {old_name} "
                   "will go in a later release.", highlight=False)
     return old
+
+
+RayOpt = Annotated[bool, typer.Option(
+    "--ray", help="Run on Ray workers (a local Ray, or --ray-address); needs "
+    "pip install 'aacvp[ray]'.")]
+RayAddressOpt = Annotated[str | None, typer.Option(
+    "--ray-address", help="Join this Ray cluster (auto or ray://host:port) instead of starting "
+    "a local one; implies --ray.")]
+WorkersOpt = Annotated[int | None, typer.Option(
+    "--workers", min=1, help="Ray workers (default: the cluster's CPUs / --cpus-per-worker, or "
+    "its GPUs / --gpus-per-worker).")]
+CpusPerWorkerOpt = Annotated[float, typer.Option(
+    "--cpus-per-worker", min=0.01, help="CPUs (and torch threads) of each Ray worker.")]
+GpusPerWorkerOpt = Annotated[float, typer.Option(
+    "--gpus-per-worker", min=0.0, help="GPUs of each Ray worker (0: CPU workers).")]
+
+
+def ray_options(ray: bool, address: str | None, workers: int | None, cpus: float,
+                gpus: float):
+    """``RayOptions`` of the --ray flags (None without --ray / --ray-address); checks that Ray
+    is installed first, so a missing extra is one line."""
+    if not ray and address is None:
+        return None
+    from aacvp_cli.distributed.ray_depth import RayOptions, require_ray
+
+    require_ray()
+    return RayOptions(address, workers, cpus, gpus)

@@ -66,6 +66,9 @@ class FusedPoints:
             never a seed).
         visibility: (M, 1 + K) int32 view indices of the images that fused each point: the
             reference first, then each agreeing neighbour (-1 where one did not agree).
+        pixels: (M, 1 + K) int64 padded-grid pixel of each point in those images (the seed
+            in the reference, where it landed in each agreeing neighbour; -1 elsewhere):
+            what fusion by clusters needs to remove the points of their overlap.
         seeds: seeds checked; max_agree: most neighbours that agreed with one seed.
         err2, rel: (S, K) squared reprojection errors and relative depth differences of a
             subsample of seeds against each neighbour (inf: no depth there).
@@ -77,6 +80,7 @@ class FusedPoints:
     kept: torch.Tensor
     marks: list[tuple[int, torch.Tensor]] = field(default_factory=list)
     visibility: np.ndarray = field(default_factory=lambda: np.zeros((0, 1), np.int32))
+    pixels: np.ndarray = field(default_factory=lambda: np.zeros((0, 1), np.int64))
     seeds: int = 0
     max_agree: int = 0
     err2: np.ndarray | None = None
@@ -84,8 +88,8 @@ class FusedPoints:
 
 
 def _check_chunk(ref: LoadedView, neighbours, geometries, seeds, thresholds: Thresholds):
-    """``(kept seeds, camera points, colours, marks, visibility, max agreeing, error sample)``
-    of a chunk (visibility: see :class:`FusedPoints`).
+    """``(kept seeds, camera points, colours, marks, (visibility, pixels), max agreeing, error
+    sample)`` of a chunk (visibility and pixels: see :class:`FusedPoints`).
 
     ``seeds`` are indices into the reference's padded grid (stride ``W + 2``).
     """
@@ -125,9 +129,11 @@ def _check_chunk(ref: LoadedView, neighbours, geometries, seeds, thresholds: Thr
     color_sum = ref.packed.index_select(0, chosen)
     marks = []
     seen_by = [torch.full((len(kept),), ref.view.index, dtype=torch.int32, device=d0.device)]
+    at = [chosen]
     for neighbour, padded, consistent in trips:
         agree = consistent.index_select(0, kept)
         seen_by.append(torch.where(agree, neighbour.view.index, -1).to(torch.int32))
+        at.append(torch.where(agree, padded.index_select(0, kept), -1))
         # Disagreeing entries point at padded pixel 0, a border pixel that is never a seed:
         # marking it is harmless and saves a compaction.
         landed = torch.where(agree, padded.index_select(0, kept), 0)
@@ -141,7 +147,9 @@ def _check_chunk(ref: LoadedView, neighbours, geometries, seeds, thresholds: Thr
     sample = (torch.stack(err2, 1), torch.stack(rel, 1)) if err2 else None
     agree_max = int(count.max()) if len(count) else 0
     visibility = torch.stack(seen_by, dim=1)
-    return chosen, cam_points, colors.to(torch.uint8), marks, visibility, agree_max, sample
+    pixels = torch.stack([a.to(torch.int64) for a in at], dim=1)
+    return (chosen, cam_points, colors.to(torch.uint8), marks, (visibility, pixels), agree_max,
+            sample)
 
 
 def fuse_reference(
@@ -165,7 +173,7 @@ def fuse_reference(
         chosen, cam_points, colors, chunk_marks, seen_by, agree, sample = _check_chunk(
             ref, neighbours, geometries, seeds[start : start + CHUNK_PIXELS], thresholds)
         kept[chosen] = True
-        parts.append((chosen, cam_points, colors, seen_by))
+        parts.append((chosen, cam_points, colors, *seen_by))
         max_agree = max(max_agree, agree)
         for index, pixels in chunk_marks:
             marks[index][pixels] = True
@@ -182,7 +190,9 @@ def _finish(ref, parts, kept, marks, seeds, max_agree, samples) -> FusedPoints:
     cam = torch.cat([p[1] for p in parts]).cpu().numpy() if parts else np.zeros((0, 3))
     colors = torch.cat([p[2] for p in parts]).cpu().numpy() if parts else np.zeros((0, 3))
     visibility = (torch.cat([p[3] for p in parts]).cpu().numpy() if parts
-                  else np.zeros((0, 1), np.int32))
+                  else np.zeros((0, 1 + len(marks)), np.int32))
+    pixels = (torch.cat([p[4] for p in parts]).cpu().numpy() if parts
+              else np.zeros((0, 1 + len(marks)), np.int64))
     rot, trans = view.cam_from_world[:3, :3], view.cam_from_world[:3, 3]
     xyz = ((cam.astype(np.float64) - trans) @ rot).astype(np.float32)
     normals = np.zeros((len(index), 3), np.float32)
@@ -196,6 +206,6 @@ def _finish(ref, parts, kept, marks, seeds, max_agree, samples) -> FusedPoints:
     return FusedPoints(
         xyz=xyz, normals=normals, colors=colors.astype(np.uint8),
         kept=unpad(kept, view.width, view.height),
-        marks=list(marks.items()), visibility=visibility,
+        marks=list(marks.items()), visibility=visibility, pixels=pixels,
         seeds=seeds, max_agree=max_agree, err2=err2, rel=rel,
     )

@@ -204,14 +204,18 @@ class _Sink:
     """Streams points to the PLY and its ``.vis`` file, the bounding box and (without voxels)
     the preview."""
 
-    def __init__(self, path: Path, renderer: SplatRenderer | None) -> None:
+    def __init__(self, path: Path, renderer: SplatRenderer | None,
+                 collect_pixels: bool = False) -> None:
         self.writer, self.renderer, self.bbox = PlyWriter(path), renderer, BoundingBox()
         self.vis = VisWriter(vis_path(path))
+        self.pixels: list[tuple[np.ndarray, np.ndarray]] | None = [] if collect_pixels else None
 
     def write(self, fused) -> None:
         if len(fused.xyz):
             self.writer.write(fused.xyz, fused.normals, fused.colors)
             self.vis.write(fused.visibility)
+            if self.pixels is not None:
+                self.pixels.append((fused.visibility, fused.pixels))
             self.bbox.add(fused.xyz)
             if self.renderer is not None:
                 self.renderer.add(fused.xyz, fused.colors)
@@ -225,16 +229,21 @@ class _Sink:
         self.vis.abort()
 
 
-def _fuse_all(references, neighbours, cache, thresholds, sink, layout, config, on_progress):
-    """Fuse every reference in order; marks go only to references still to come."""
+def _fuse_all(references, neighbours, cache, thresholds, sink, layout, config, on_progress,
+              allowed: dict | None = None):
+    """Fuse every reference in order; marks go only to references still to come
+    (``allowed``: per image name, the only pixels that may seed)."""
     marks, stats = FusedMarks(), FusionStats()
     pending = {view.index for view in references}
     for step, view in enumerate(references, start=1):
         ref = cache.get(view.index)
         others = [cache.get(i) for i in neighbours[view.index]]
         size = (view.width + 2) * (view.height + 2)
-        fused = fuse_reference(ref, others, marks.pop(view.index, size, cache.device),
-                               thresholds)
+        blocked = marks.pop(view.index, size, cache.device)
+        if allowed is not None and view.name in allowed:
+            only = ~allowed[view.name].to(ref.padded.device)
+            blocked = only if blocked is None else blocked | only
+        fused = fuse_reference(ref, others, blocked, thresholds)
         pending.discard(view.index)
         for index, pixels in fused.marks:
             if index in pending:
@@ -249,6 +258,25 @@ def _fuse_all(references, neighbours, cache, thresholds, sink, layout, config, o
     return stats
 
 
+def pixels_path(cloud: Path) -> Path:
+    """The side file of a cluster's cloud with each point's images and pixels."""
+    return cloud.with_name(cloud.name + ".pixels.npz")
+
+
+def _save_pixels(path: Path, rows: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    """(M, W) image indices and padded-grid pixels (-1 padded to the widest reference)."""
+    from aacvp_cli.io.atomic import atomic_open
+
+    rows = rows or [(np.zeros((0, 1), np.int32), np.zeros((0, 1), np.int64))]
+    width = max(v.shape[1] for v, _ in rows)
+    images = np.concatenate([np.pad(v, ((0, 0), (0, width - v.shape[1])), constant_values=-1)
+                             for v, _ in rows]).astype(np.int32)
+    pixels = np.concatenate([np.pad(p, ((0, 0), (0, width - p.shape[1])), constant_values=-1)
+                             for _, p in rows]).astype(np.int64)
+    with atomic_open(path, "wb") as handle:
+        np.savez(handle, images=images, pixels=pixels)
+
+
 def _renderer(view: ViewInput) -> SplatRenderer:
     return SplatRenderer(view.K, view.cam_from_world, view.width, view.height)
 
@@ -256,13 +284,18 @@ def _renderer(view: ViewInput) -> SplatRenderer:
 def run_fusion(
     project: Path, out_dir: Path, config: FusionConfig, images: Path | None = None,
     refs: list[str] | None = None, device="cpu", on_progress: ProgressFn | None = None,
-    *, cloud: Path | None = None, scene=None,
+    *, cloud: Path | None = None, scene=None, part: bool = False,
+    allowed: dict | None = None,
 ) -> FusionResult:
     """Fuse ``<out_dir>/depth/*.pfm`` (and confidences) into ``cloud`` (default scene.ply).
 
     ``refs`` restricts the references to these images (names or ids); every image with a
     depth map can still be a neighbour.
-    ``scene`` skips loading the project again when the caller has it. Raises ``InputError``
+    ``scene`` skips loading the project again when the caller has it. ``part``: this is one
+    cluster of a fusion by clusters (:mod:`aacvp_cli.fusion.clusters`): each point's images
+    and pixels also go to ``<cloud>.pixels.npz`` and ``run.json`` is left to the caller;
+    ``allowed``: image name -> bool padded-grid mask of the only pixels that may seed.
+    Raises ``InputError``
     for missing depth maps of all images, grid-size mismatches, a bad output path, and an
     empty result (naming the filter that removed everything). Convention: COLMAP pixels.
     """
@@ -288,32 +321,36 @@ def run_fusion(
                       None if config.mask_dir is None else Path(config.mask_dir), device,
                       config.min_texture, photometric=config.max_color_diff is not None)
     stats, count, bbox, preview = _fuse_to(target, references, neighbours, cache, thresholds,
-                                           layout, config, on_progress)
+                                           layout, config, on_progress, part, allowed)
     result = FusionResult(target, count, bbox, [v.name for v in references], missing,
                           min_views, preview, time.perf_counter() - start,
                           sum(v.width * v.height for v in references), cache.loads, stats,
                           left_out)
-    _record(layout, config, result)
+    if not part:
+        _record(layout, config, result)
     return result
 
 
-def _fuse_to(target, references, neighbours, cache, thresholds, layout, config, on_progress):
+def _fuse_to(target, references, neighbours, cache, thresholds, layout, config, on_progress,
+             part: bool = False, allowed: dict | None = None):
     """Fuse into ``target`` (voxel-downsampled when asked); (stats, count, bbox, preview)."""
     raw = target if config.voxel is None else target.with_name(f".{target.name}.raw.ply")
     renderer = _renderer(references[0]) if config.preview and config.voxel is None else None
-    sink = _Sink(raw, renderer)
+    sink = _Sink(raw, renderer, collect_pixels=part)
     try:
         stats = _fuse_all(references, neighbours, cache, thresholds, sink, layout, config,
-                          on_progress)
+                          on_progress, allowed)
     except BaseException:
         sink.abort()
         raise
-    if stats.points == 0:
+    if stats.points == 0 and not part:
         sink.abort()
         raise InputError(empty_message(stats, config, thresholds.min_views))
     count, bbox = sink.close(), sink.bbox.as_tuple()
+    if sink.pixels is not None:
+        _save_pixels(pixels_path(raw), sink.pixels)
     if config.voxel is not None:
-        count, bbox, renderer = _downsample(raw, target, config, references[0])
+        count, bbox, renderer = downsample_cloud(raw, target, config, references[0])
     preview = None
     if renderer is not None:
         photo = cache.get(references[0].index).colors.cpu().numpy()
@@ -321,7 +358,7 @@ def _fuse_to(target, references, neighbours, cache, thresholds, layout, config, 
     return stats, count, bbox, preview
 
 
-def _downsample(raw: Path, target: Path, config: FusionConfig, first: ViewInput):
+def downsample_cloud(raw: Path, target: Path, config: FusionConfig, first: ViewInput):
     """Voxel-downsample the raw cloud into ``target`` (its ``.vis``: the union of the merged
     points' images); (count, bbox, renderer or None)."""
     try:
@@ -343,7 +380,8 @@ def _downsample(raw: Path, target: Path, config: FusionConfig, first: ViewInput)
     return len(cloud), box.as_tuple(), renderer
 
 
-def _record(layout: OutputLayout, config: FusionConfig, result: FusionResult) -> None:
+def _record(layout: OutputLayout, config: FusionConfig, result: FusionResult,
+            clusters: dict | None = None) -> None:
     """Merge a ``fusion`` section (config and result) into an existing ``run.json``.
 
     Without a run record of the depth stage (e.g. depth maps from another tool) nothing is
@@ -353,7 +391,10 @@ def _record(layout: OutputLayout, config: FusionConfig, result: FusionResult) ->
     if not record.exists:
         return
     try:
-        record.set("fusion", {"config": config.to_dict(), **result.to_dict()})
+        section = {"config": config.to_dict(), **result.to_dict()}
+        if clusters is not None:
+            section["clusters"] = clusters
+        record.set("fusion", section)
     except OSError as exc:
         log.warning("Could not update %s: %s", layout.run_json, exc.strerror or exc)
 

@@ -96,3 +96,25 @@ def test_missing_ray_is_one_line_with_the_install_command(monkeypatch, project, 
         require_ray()
     assert_input_error(run("reconstruct", project, "--run", tmp_path, "--ray"),
                        "pip install 'aacvp[ray]'")
+
+
+def test_fusion_by_clusters_on_ray_matches_single_fusion(local_ray, gt, tmp_path):
+    import shutil
+
+    from aacvp_cli.config import FusionConfig
+    from aacvp_cli.distributed.ray_depth import RayOptions
+    from aacvp_cli.fusion.fuse import run_fusion
+    from aacvp_cli.io.ply import read_ply
+    from aacvp_cli.pipeline import fuse
+
+    project = shutil.copytree(gt.project, tmp_path / "project")
+    config = FusionConfig(preview=False)
+    single = run_fusion(project, project / "aacvp", config, cloud=tmp_path / "single.ply")
+    merged = fuse(project, project / "aacvp", config, cloud=tmp_path / "ray.ply",
+                  cluster=RayOptions(workers=2))
+    assert abs(merged.num_points - single.num_points) <= 0.01 * single.num_points
+    assert len(read_ply(merged.cloud)) == merged.num_points
+    result = run("fuse", project, "--ply", tmp_path / "cli.ply", "--ray", "--workers", "2",
+                 "--no-preview")
+    assert result.exit_code == 0, result.output
+    assert len(read_ply(tmp_path / "cli.ply")) == merged.num_points
