@@ -195,25 +195,32 @@ def build_world(rng, cam_from_world, K, size: tuple[int, int], target) -> World:
     # Objects keep clear of the key light too, so it never sits inside one.
     keep_clear = np.vstack([centres, key_position])
     parts += random_objects(rng, keep_clear, view_points, int(rng.integers(12, 46)))
-    vertices, triangles = meshes.merge([(v, t) for v, t, _ in parts])
-    normals = np.concatenate([meshes.vertex_normals(v, t) for v, t, _ in parts])
-    triangle_object = np.concatenate([np.full(len(t), k) for k, (_, t, _) in enumerate(parts)])
     light = rng.normal(size=3)
     light[2] = abs(light[2]) + 0.5
     ambient = float(rng.uniform(0.1, 0.35))
     key = float(rng.uniform(0.3, 0.7)) * (1.0 - ambient)
+    bank = TextureBank(rng)
+    return _assemble(parts, bank, light, ambient, key_position, key, rng.random() < 0.7)
+
+
+def _assemble(parts: list[tuple], bank: TextureBank, light: np.ndarray, ambient: float,
+              key_position: np.ndarray, key: float, shadows: bool) -> World:
+    """The ``World`` of ``parts`` (world vertices, triangles, SceneObject) and their lights."""
+    vertices, triangles = meshes.merge([(v, t) for v, t, _ in parts])
+    normals = np.concatenate([meshes.vertex_normals(v, t) for v, t, _ in parts])
+    triangle_object = np.concatenate([np.full(len(t), k) for k, (_, t, _) in enumerate(parts)])
     return World(
         vertices=vertices.astype(np.float32),
         triangles=triangles.astype(np.uint32),
         normals=normals.astype(np.float32),
         triangle_object=triangle_object.astype(np.int32),
         objects=[obj for _, _, obj in parts],
-        bank=TextureBank(rng),
+        bank=bank,
         light=(light / np.linalg.norm(light)).astype(np.float32),
         ambient=ambient,
-        key_position=key_position.astype(np.float32),
+        key_position=np.asarray(key_position).astype(np.float32),
         key=key,
-        shadows=bool(rng.random() < 0.7),
+        shadows=bool(shadows),
     )
 
 
@@ -298,25 +305,12 @@ def build_object_world(rng, cam_from_world, K, size: tuple[int, int], target) ->
         vertices, triangles = meshes.quad(corners)
         material = random_material(rng, extent)
         parts.append((vertices, triangles, SceneObject(np.eye(3), vertices[0], material)))
-    vertices, triangles = meshes.merge([(v, t) for v, t, _ in parts])
-    normals = np.concatenate([meshes.vertex_normals(v, t) for v, t, _ in parts])
-    triangle_object = np.concatenate([np.full(len(t), k) for k, (_, t, _) in enumerate(parts)])
     light = rng.normal(size=3)
     light[2] = abs(light[2]) + 0.5
     ambient = float(rng.uniform(0.05, 0.3))
     towards_key = rng.normal(size=3)
     towards_key[2] = abs(towards_key[2]) + 0.3
     key_position = target + towards_key / np.linalg.norm(towards_key) * rng.uniform(1.0, 2.0)
-    return World(
-        vertices=vertices.astype(np.float32),
-        triangles=triangles.astype(np.uint32),
-        normals=normals.astype(np.float32),
-        triangle_object=triangle_object.astype(np.int32),
-        objects=[obj for _, _, obj in parts],
-        bank=TextureBank(rng),
-        light=(light / np.linalg.norm(light)).astype(np.float32),
-        ambient=ambient,
-        key_position=key_position.astype(np.float32),
-        key=float(rng.uniform(0.3, 0.7)) * (1.0 - ambient),
-        shadows=bool(rng.random() < 0.7),
-    )
+    bank = TextureBank(rng)
+    key = float(rng.uniform(0.3, 0.7)) * (1.0 - ambient)
+    return _assemble(parts, bank, light, ambient, key_position, key, rng.random() < 0.7)

@@ -71,3 +71,54 @@ def ensure_writable_dir(path: str | os.PathLike, option: str = "--run") -> Path:
             "writable folder."
         ) from exc
     return path
+
+
+class AtomicStream:
+    """A binary file written in pieces that appears at ``path`` only when closed, with a count
+    (or any header field) patched in at the end; ``abort`` leaves ``path`` as it was.
+
+    Subclasses write with ``self._handle`` and give :meth:`close` the header patches.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.count = 0
+        self._context = atomic_open(self.path, "wb")
+        self._handle = self._context.__enter__()
+        self._closed = False
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError(f"{type(self).__name__} is closed")
+
+    def _finish(self, patches: list[tuple[int, bytes]]) -> int:
+        """Write ``(offset, bytes)`` patches, move the file into place; returns the count."""
+        if not self._closed:
+            self._closed = True
+            for offset, data in patches:
+                self._handle.seek(offset)
+                self._handle.write(data)
+            self._handle.seek(0, os.SEEK_END)
+            self._context.__exit__(None, None, None)
+        return self.count
+
+    def abort(self) -> None:
+        """Drop the partial file (the target path is left as it was)."""
+        if not self._closed:
+            self._closed = True
+            try:
+                self._context.__exit__(RuntimeError, RuntimeError("aborted"), None)
+            except RuntimeError:
+                pass
+
+    def close(self) -> int:
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from aacvp_cli.errors import InputError
-from aacvp_cli.io.atomic import atomic_open
+from aacvp_cli.io.atomic import AtomicStream
 
 VERTEX_DTYPE = np.dtype([
     ("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
@@ -64,7 +64,7 @@ def pack_vertices(xyz, normals=None, colors=None) -> np.ndarray:
     return out
 
 
-class PlyWriter:
+class PlyWriter(AtomicStream):
     """Stream points into a PLY file; use as a context manager or call :meth:`close`.
 
     >>> with PlyWriter("scene.ply") as ply:          # doctest: +SKIP
@@ -72,50 +72,22 @@ class PlyWriter:
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
-        self.path = Path(path)
-        self.count = 0
-        self._context = atomic_open(self.path, "wb")
-        self._handle = self._context.__enter__()
+        super().__init__(path)
         head = _header("0".ljust(_COUNT_WIDTH))
         self._count_offset = head.index(b"element vertex ") + len(b"element vertex ")
         self._handle.write(head)
-        self._closed = False
 
     def write(self, xyz, normals=None, colors=None) -> None:
         """Append points: xyz (N, 3), normals (N, 3) or None, colors (N, 3) uint8 or None."""
-        if self._closed:
-            raise ValueError("PlyWriter is closed")
+        self._check_open()
         vertices = pack_vertices(xyz, normals, colors)
         self._handle.write(vertices.tobytes())
         self.count += len(vertices)
 
     def close(self) -> int:
         """Patch the vertex count, move the file into place; returns the number of points."""
-        if not self._closed:
-            self._closed = True
-            self._handle.seek(self._count_offset)
-            self._handle.write(str(self.count).ljust(_COUNT_WIDTH).encode("ascii"))
-            self._handle.seek(0, os.SEEK_END)
-            self._context.__exit__(None, None, None)
-        return self.count
-
-    def abort(self) -> None:
-        """Drop the partial file (the target path is left as it was)."""
-        if not self._closed:
-            self._closed = True
-            try:
-                self._context.__exit__(RuntimeError, RuntimeError("aborted"), None)
-            except RuntimeError:
-                pass
-
-    def __enter__(self) -> PlyWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
+        count = str(self.count).ljust(_COUNT_WIDTH).encode("ascii")
+        return self._finish([(self._count_offset, count)])
 
 
 def write_ply(path: str | os.PathLike, xyz, normals=None, colors=None) -> None:

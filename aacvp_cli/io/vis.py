@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aacvp_cli.io.atomic import atomic_open
+from aacvp_cli.io.atomic import AtomicStream
 
 
 def vis_path(cloud: str | os.PathLike) -> Path:
@@ -42,42 +42,24 @@ def _rows(visibility: np.ndarray) -> bytes:
     return table.astype("<u4")[keep].tobytes()
 
 
-class VisWriter:
+class VisWriter(AtomicStream):
     """Stream visibility records into a ``.vis`` file; atomic like :class:`PlyWriter`.
 
     ``write`` takes (M, K) int image indices with -1 in unused slots, in point order.
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
-        self.path, self.count, self._closed = Path(path), 0, False
-        self._context = atomic_open(self.path, "wb")
-        self._handle = self._context.__enter__()
+        super().__init__(path)
         self._handle.write(struct.pack("<Q", 0))
 
     def write(self, visibility: np.ndarray) -> None:
-        if self._closed:
-            raise ValueError("VisWriter is closed")
+        self._check_open()
         self._handle.write(_rows(visibility))
         self.count += len(visibility)
 
     def close(self) -> int:
         """Patch the point count, move the file into place; returns the number of points."""
-        if not self._closed:
-            self._closed = True
-            self._handle.seek(0)
-            self._handle.write(struct.pack("<Q", self.count))
-            self._handle.seek(0, os.SEEK_END)
-            self._context.__exit__(None, None, None)
-        return self.count
-
-    def abort(self) -> None:
-        """Drop the partial file (the target path is left as it was)."""
-        if not self._closed:
-            self._closed = True
-            try:
-                self._context.__exit__(RuntimeError, RuntimeError("aborted"), None)
-            except RuntimeError:
-                pass
+        return self._finish([(0, struct.pack("<Q", self.count))])
 
 
 def write_vis(path: str | os.PathLike, visibility: list[np.ndarray] | np.ndarray) -> None:
