@@ -118,3 +118,15 @@ def test_fusion_by_clusters_on_ray_matches_single_fusion(local_ray, gt, tmp_path
                  "--no-preview")
     assert result.exit_code == 0, result.output
     assert len(read_ply(tmp_path / "cli.ply")) == merged.num_points
+
+
+def test_a_worker_that_cannot_see_the_run_fails_each_reference_with_the_reason(tmp_path):
+    """The actor's own logic, in this process: no hang, one clear sentence per reference."""
+    from aacvp_cli.distributed.ray_depth import DepthWorker
+
+    worker = DepthWorker(str(tmp_path / "nowhere"), str(tmp_path / "nowhere" / "images"),
+                         str(tmp_path / "run"), str(tmp_path / "w.pt"), CONFIG, 1, "hash", {})
+    rows = [json.loads(r) for r in worker({"refs": [json.dumps([0, 1])]})["result"]]
+    assert [r["index"] for r in rows] == [0, 1]
+    assert all(r["status"] == "failed" and "storage every worker sees" in r["message"]
+               for r in rows)
