@@ -8,18 +8,17 @@ step is below 2e-5 of the largest depth); value 0 means no depth. Lossless PNG, 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from aacvp_cli.errors import InputError
-from aacvp_cli.io.atomic import atomic_write_bytes, atomic_write_text
+from aacvp_cli.io.atomic import atomic_write_bytes
+from aacvp_cli.io.depth_scale import SCALE_FILE, read_depth_scale, write_depth_scale
 from aacvp_cli.io.pfm import read_pfm, write_pfm
 
 FORMATS = ("pfm", "png16")
-SCALE_FILE = "depth_scale.json"
 MAX_VALUE = 65000
 
 
@@ -41,7 +40,7 @@ def write_gt_depths(gt_dir: Path, names: list[str], depths: np.ndarray, fmt: str
             raise RuntimeError(f"could not encode the depth of {name}")
         atomic_write_bytes(gt_dir / f"{name}.png", encoded.tobytes())
     meta = {"scale": scale, "unit": "metre", "encoding": "depth = value * scale; 0 = no depth"}
-    atomic_write_text(gt_dir / SCALE_FILE, json.dumps(meta, indent=2) + "\n")
+    write_depth_scale(gt_dir, meta)
 
 
 def read_gt_depth(project: Path, name: str) -> np.ndarray:
@@ -59,8 +58,8 @@ def read_gt_depth(project: Path, name: str) -> np.ndarray:
     values = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
     if values is None or values.dtype != np.uint16:
         raise InputError(f"{png} is not a 16-bit PNG depth map; regenerate the scene.")
-    try:
-        scale = float(json.loads((gt_dir / SCALE_FILE).read_text())["scale"])
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputError(f"Cannot read the depth scale {gt_dir / SCALE_FILE}: {exc}.") from exc
+    scale = read_depth_scale(gt_dir)
+    if scale is None:
+        raise InputError(f"{png} is a 16-bit PNG without {gt_dir / SCALE_FILE}; regenerate "
+                         "the scene.")
     return (values.astype(np.float64) * scale).astype(np.float32)

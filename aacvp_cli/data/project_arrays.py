@@ -8,7 +8,6 @@ cropped here) so that they just cover the training sample size.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -16,10 +15,9 @@ import numpy as np
 
 from aacvp_cli.errors import InputError
 from aacvp_cli.io.atomic import atomic_open
+from aacvp_cli.io.depth_scale import read_depth_scale
 from aacvp_cli.io.images import read_image_rgb
 from aacvp_cli.io.pfm import read_pfm
-
-SCALE_FILE = "depth_scale.json"
 
 
 def read_depth_file(folder: Path, name: str, units_per_metre: float | None = None) -> np.ndarray:
@@ -41,8 +39,8 @@ def read_depth_file(folder: Path, name: str, units_per_metre: float | None = Non
             raise InputError(f"{path} is not a 16-bit PNG depth map.")
         if units_per_metre:
             return (values / float(units_per_metre)).astype(np.float32)
-        if (folder / SCALE_FILE).is_file():
-            scale = float(json.loads((folder / SCALE_FILE).read_text())["scale"])
+        scale = read_depth_scale(folder)
+        if scale is not None:
             return (values * scale).astype(np.float32)
         raise InputError(f"{path} is a 16-bit PNG: pass --gt-scale (units per metre).")
     raise InputError(f"No ground-truth depth for {name} in {folder} (.pfm or 16-bit .png).")

@@ -12,7 +12,6 @@ or NaN means no depth.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -20,13 +19,13 @@ import numpy as np
 
 from aacvp_cli.errors import InputError
 from aacvp_cli.io.colmap_dense import read_depth_map
+from aacvp_cli.io.depth_scale import SCALE_FILE, read_depth_scale
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm
 
 #: Suffixes of depth files, longest first so ``.geometric.bin`` wins over ``.bin``.
 SUFFIXES = (".geometric.bin", ".photometric.bin", ".bin", ".pfm", ".png")
 #: File beside 16-bit PNGs that holds their scale (metres per unit), as ``aacvp synth`` writes.
-SCALE_FILE = "depth_scale.json"
 #: Sub-folders searched, in order, for predictions (run, project, COLMAP workspace) ...
 PRED_NESTED = ("depth", "aacvp/depth", "stereo/depth_maps", "dense/stereo/depth_maps")
 #: ... and for ground truth (a synthetic project).
@@ -93,12 +92,10 @@ def _png_scale(path: Path, units_per_metre: float | None) -> float:
             raise InputError(f"--gt-scale must be positive (got {units_per_metre}).")
         return 1.0 / float(units_per_metre)
     folders = [path.parent] + [p for p in path.parents if p.name == "gt_depth"][:1]
-    for scale_file in (folder / SCALE_FILE for folder in folders):
-        if scale_file.is_file():
-            try:
-                return float(json.loads(scale_file.read_text())["scale"])
-            except (OSError, ValueError, KeyError, TypeError) as exc:
-                raise InputError(f"Cannot read the depth scale in {scale_file} ({exc}).") from exc
+    for folder in folders:
+        scale = read_depth_scale(folder)
+        if scale is not None:
+            return scale
     raise InputError(f"{path} is a 16-bit PNG without a {SCALE_FILE} beside it; pass "
                      "--gt-scale UNITS_PER_METRE (e.g. 1000 for millimetres).")
 
