@@ -107,8 +107,9 @@ class ProgressView:
                           highlight=False)
         mean = f"{sum(self.seconds) / len(self.seconds):.2f} s/view" if self.seconds else ""
         status = {"done": "", "skipped": "skipped ", "failed": "FAILED "}[event.kind]
+        extra = f"  ({event.message})" if event.kind == "done" and event.message else ""
         self.progress.update(self.task, advance=1,
-                             status=f"{mean}  {status}{event.name}".strip())
+                             status=escape(f"{mean}  {status}{event.name}{extra}".strip()))
 
 
 def run_depth_stage(project, images, out, refs, config, weights, overwrite, echo=True,

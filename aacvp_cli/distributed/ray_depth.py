@@ -19,6 +19,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -170,7 +171,8 @@ class DepthWorker:
                 row["index"] = index
                 row["input_failure"] = name in summary.input_failures
                 results.append(row)
-        return {"result": [json.dumps(r) for r in results]}
+        worker = f"{os.uname().nodename}:{os.getpid()}"
+        return {"result": [json.dumps({**r, "worker": worker}) for r in results]}
 
 
 def run_on_ray(ctx, plan, bad_images: dict[int, str], options: RayOptions, overwrite: bool,
@@ -215,16 +217,22 @@ def run_on_ray(ctx, plan, bad_images: dict[int, str], options: RayOptions, overw
             "bad_images": {int(k): v for k, v in bad_images.items()}})
     names = {i: ctx.scene.views[i].name for i in order}
     started = time.perf_counter()
+    per_worker: dict[str, int] = {}
     for row in results.iter_rows():
         result = json.loads(row["result"])
         name = names[result["index"]]
+        worker = result.get("worker", "?")
+        per_worker[worker] = per_worker.get(worker, 0) + 1
         if result["status"] == "done":
             info = result["info"]
             ctx.record.finish_reference(name, info)
             summary.done.append(name)
             summary.seconds[name] = info["seconds"]
             summary.written.extend(ctx.layout.root / p for p in info["paths"])
-            progress(ProgressEvent("done", name, seconds=info["seconds"]))
+            elapsed = max(time.perf_counter() - started, 1e-9)
+            rates = ", ".join(f"{60 * n / elapsed:.1f}" for n in per_worker.values())
+            progress(ProgressEvent("done", name, seconds=info["seconds"],
+                                   message=f"{len(per_worker)} workers: {rates} views/min"))
         else:
             summary.failed[name] = result["message"]
             if result.get("input_failure"):
@@ -232,7 +240,7 @@ def run_on_ray(ctx, plan, bad_images: dict[int, str], options: RayOptions, overw
             ctx.record.fail_reference(name, result["message"])
             progress(ProgressEvent("failed", name, message=result["message"]))
     summary.cluster = {"ray_address": options.address or "local", "workers": workers,
-                       "chunks": len(pieces),
+                       "chunks": len(pieces), "references_per_worker": per_worker,
                        "wall_seconds": round(time.perf_counter() - started, 2)}
     unseen = [f for f in summary.failed.values() if "storage every worker sees" in f]
     if unseen and len(unseen) == len(order):

@@ -69,7 +69,8 @@ def test_ray_depth_maps_equal_the_single_process_ones(local_ray, project, weight
     for name in ours:
         assert np.allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6), name
     record = json.loads((tmp_path / "run.json").read_text())
-    assert record["summary"]["cluster"]["workers"] == 2
+    cluster = record["summary"]["cluster"]
+    assert cluster["workers"] == 2 and sum(cluster["references_per_worker"].values()) == 5
     assert set(record["references"]) == {n[: -len(".pfm")] for n in ours}
 
 
