@@ -131,27 +131,30 @@ def _read_part(cloud: Path):
         return read_ply(cloud), data["images"], data["pixels"]
 
 
-def merge_parts(clouds: list[Path], target: Path, order: dict[int, int]) -> tuple[int, dict]:
-    """Write the points of the part clouds that :func:`select_points` keeps into ``target``
-    and its ``.vis``; returns ``(points written, {"dropped": n})``."""
+def merge_parts(parts: list[tuple], target: Path, order: dict[int, int]
+                ) -> tuple[int, tuple | None, dict]:
+    """Write the points of the parts (``(cloud, images, pixels)`` as :func:`_read_part`
+    returns them) that :func:`select_points` keeps into ``target`` and its ``.vis``; returns
+    ``(points written, bounding box, {"dropped": n})``."""
+    from aacvp_cli.fusion.cloud import BoundingBox
     from aacvp_cli.io.ply import PlyWriter
     from aacvp_cli.io.vis import VisWriter, vis_path
 
-    parts = [_read_part(c) for c in clouds]
     keep, _ = select_points([(images, pixels) for _, images, pixels in parts], order)
-    writer, vis = PlyWriter(target), VisWriter(vis_path(target))
+    writer, vis, box = PlyWriter(target), VisWriter(vis_path(target)), BoundingBox()
     try:
         for (cloud, images, _), mask in zip(parts, keep, strict=True):
             if mask.any():
                 writer.write(cloud.xyz[mask], cloud.normals[mask], cloud.colors[mask])
                 vis.write(images[mask])
+                box.add(cloud.xyz[mask])
     except BaseException:
         writer.abort()
         vis.abort()
         raise
     vis.close()
     dropped = int(sum((~m).sum() for m in keep))
-    return writer.close(), {"dropped": dropped}
+    return writer.close(), box.as_tuple(), {"dropped": dropped}
 
 
 def _remove_part(cloud: Path) -> None:
@@ -176,26 +179,15 @@ def fuse_by_clusters(project: Path, out_dir: Path, config: FusionConfig, cluster
     from aacvp_cli.fusion.fuse import (
         FusionResult,
         _record,
-        cloud_target,
         downsample_cloud,
+        plan_fusion,
         run_fusion,
     )
-    from aacvp_cli.fusion.inputs import plan_inputs
-    from aacvp_cli.io.layout import OutputLayout
-    from aacvp_cli.io.views_json import read_views_json
     from aacvp_cli.io.vis import vis_path
-    from aacvp_cli.scene.colmap import load_scene
 
     start = time.perf_counter()
-    layout = OutputLayout(Path(out_dir))
-    target = cloud_target(Path(cloud) if cloud is not None else layout.cloud)
-    if scene is None:
-        scene = load_scene(project, images=images, out_dir=out_dir)
-    views = read_views_json(layout.views_json) if layout.views_json.is_file() else None
-    inputs, references, missing = plan_inputs(scene, layout, views, None)
-    if not references:
-        raise InputError(f"No depth maps in {layout.depth_dir} to fuse; run `aacvp depth` "
-                         "first (or pass --run DIR).")
+    layout, target, scene, _, references, missing, left_out = plan_fusion(
+        project, out_dir, config, images, None, cloud, scene)
     order = {view.index: position for position, view in enumerate(references)}
     groups = cut_clusters([v.name for v in references], clusters)
     part_config = dataclasses.replace(config, voxel=None, preview=False)
@@ -205,20 +197,20 @@ def fuse_by_clusters(project: Path, out_dir: Path, config: FusionConfig, cluster
               "cloud": part, "part": True} for names, part in zip(groups, parts, strict=True)]
     try:
         results = list((run_parts or _run_here)(tasks, run_fusion))
-        first = [_read_part(r.cloud) for r in results]
+        loaded = [_read_part(r.cloud) for r in results]
         part_of = {view.index: k for k, names in enumerate(groups)
                    for view in references if view.name in set(names)}
-        _, orphans = select_points([(i, p) for _, i, p in first], order, part_of)
+        _, orphans = select_points([(i, p) for _, i, p in loaded], order, part_of)
         if orphans:
             results.append(_repair(tasks[0], orphans, references, parts, run_fusion))
+            loaded.append(_read_part(results[-1].cloud))
         raw = target if config.voxel is None else target.with_name(f".{target.name}.raw.ply")
-        count, info = merge_parts([r.cloud for r in results], raw, order)
+        count, bbox, info = merge_parts(loaded, raw, order)
         if count == 0:
             raw.unlink(missing_ok=True)
             vis_path(raw).unlink(missing_ok=True)
             raise InputError("Fusion removed every pixel of every cluster; run `aacvp fuse` "
                              "without --ray to see which filter did it.")
-        bbox = None
         if config.voxel is not None:
             count, bbox, _ = downsample_cloud(raw, target, dataclasses.replace(config,
                                                                                preview=False),
@@ -226,17 +218,10 @@ def fuse_by_clusters(project: Path, out_dir: Path, config: FusionConfig, cluster
     finally:
         for part in parts:
             _remove_part(part)
-    if bbox is None:
-        from aacvp_cli.fusion.cloud import BoundingBox
-        from aacvp_cli.io.ply import read_ply
-
-        box = BoundingBox()
-        box.add(read_ply(target).xyz)
-        bbox = box.as_tuple()
     result = FusionResult(target, count, bbox, [v.name for v in references], missing,
                           min(r.min_views for r in results), None, time.perf_counter() - start,
                           sum(r.input_pixels for r in results), sum(r.view_loads for r in results),
-                          misregistered=results[0].misregistered)
+                          misregistered=left_out)
     for r in results:
         for name in ("pixels", "with_depth", "confident", "textured", "unmasked", "seeds"):
             setattr(result.stats, name, getattr(result.stats, name) + getattr(r.stats, name))

@@ -281,6 +281,27 @@ def _renderer(view: ViewInput) -> SplatRenderer:
     return SplatRenderer(view.K, view.cam_from_world, view.width, view.height)
 
 
+def plan_fusion(project: Path, out_dir: Path, config: FusionConfig, images: Path | None,
+                refs: list[str] | None, cloud: Path | None, scene=None):
+    """What a fusion run fuses: ``(layout, target cloud, scene, inputs, references, missing
+    names, misregistered names left out)``, after the checks every run makes (options, output
+    path, depth maps there and of the right size, staleness warnings)."""
+    _validate(config)
+    layout = OutputLayout(Path(out_dir))
+    target = cloud_target(Path(cloud) if cloud is not None else layout.cloud)
+    if scene is None:
+        from aacvp_cli.scene.colmap import load_scene
+
+        scene = load_scene(project, images=images, out_dir=out_dir)
+    views = read_views_json(layout.views_json) if layout.views_json.is_file() else None
+    inputs, references, missing = plan_inputs(scene, layout, views, refs)
+    inputs, references, left_out = _drop_misregistered(scene, inputs, references,
+                                                       config.max_image_error)
+    _check_inputs(layout, inputs, references, missing)
+    _warn_stale(layout, inputs)
+    return layout, target, scene, inputs, references, missing, left_out
+
+
 def run_fusion(
     project: Path, out_dir: Path, config: FusionConfig, images: Path | None = None,
     refs: list[str] | None = None, device="cpu", on_progress: ProgressFn | None = None,
@@ -300,19 +321,8 @@ def run_fusion(
     empty result (naming the filter that removed everything). Convention: COLMAP pixels.
     """
     start = time.perf_counter()
-    _validate(config)
-    layout = OutputLayout(Path(out_dir))
-    target = cloud_target(Path(cloud) if cloud is not None else layout.cloud)
-    if scene is None:
-        from aacvp_cli.scene.colmap import load_scene
-
-        scene = load_scene(project, images=images, out_dir=out_dir)
-    views = read_views_json(layout.views_json) if layout.views_json.is_file() else None
-    inputs, references, missing = plan_inputs(scene, layout, views, refs)
-    inputs, references, left_out = _drop_misregistered(scene, inputs, references,
-                                                       config.max_image_error)
-    _check_inputs(layout, inputs, references, missing)
-    _warn_stale(layout, inputs)
+    layout, target, scene, inputs, references, missing, left_out = plan_fusion(
+        project, out_dir, config, images, refs, cloud, scene)
     neighbours = fusion_neighbours(scene, inputs, references, config.num_neighbours)
     min_views = _min_views(config, neighbours)
     thresholds = Thresholds(config.max_reproj, config.max_depth_diff, min_views,
