@@ -180,15 +180,12 @@ def run_on_ray(ctx, plan, bad_images: dict[int, str], options: RayOptions, overw
     """The depth stage of ``plan`` on Ray, filling ``summary`` and ``ctx.record`` as results
     come back (see the module docstring)."""
     from aacvp_cli.inference.cache import neighbour_order
-    from aacvp_cli.inference.outputs import outputs_complete
-    from aacvp_cli.inference.runner import ProgressEvent
+    from aacvp_cli.inference.runner import ProgressEvent, already_done
 
     ray = start_ray(options)
     todo = []
     for index, entry in zip(plan.indices, plan.entries, strict=True):
-        grid = entry.processed
-        if (not overwrite and ctx.record.finished_with(entry.name, ctx.digest)
-                and outputs_complete(ctx.layout, entry.name, (grid.width, grid.height))):
+        if not overwrite and already_done(ctx, entry):
             summary.skipped.append(entry.name)
             progress(ProgressEvent("skipped", entry.name))
         else:

@@ -198,10 +198,7 @@ class DepthRunner:
                 "levels": [t.to_dict() for t in prediction.levels]}
 
     def _skippable(self, entry: ReferenceEntry, overwrite: bool) -> bool:
-        if overwrite or not self.ctx.record.finished_with(entry.name, self.ctx.digest):
-            return False
-        grid = _size_of(entry)
-        return outputs_complete(self.ctx.layout, entry.name, (grid.width, grid.height))
+        return not overwrite and already_done(self.ctx, entry)
 
     # --------------------------------------------------------------------- loop
     def run(self, indices: list[int], entries: list[ReferenceEntry], overwrite: bool,
@@ -246,6 +243,14 @@ class DepthRunner:
         summary.seconds[entry.name] = info["seconds"]
         summary.written.extend(self.ctx.layout.root / p for p in info["paths"])
         self.on_progress(ProgressEvent("done", entry.name, seconds=info["seconds"]))
+
+
+def already_done(ctx: RunContext, entry: ReferenceEntry) -> bool:
+    """Whether ``entry``'s outputs are recorded with the run's hash and read back whole."""
+    if not ctx.record.finished_with(entry.name, ctx.digest):
+        return False
+    grid = _size_of(entry)
+    return outputs_complete(ctx.layout, entry.name, (grid.width, grid.height))
 
 
 def _size_of(entry: ReferenceEntry) -> ProcessedGrid:
