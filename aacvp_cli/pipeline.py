@@ -1,14 +1,19 @@
-"""Step functions of the tool: views, depth maps of a project, fusion, and the whole
-reconstruction.
+"""Step functions of the tool: one per command that composes stages (views, depth, adapt,
+fuse, reconstruct).
 
-Each returns what it did and the paths it wrote; library code never reads CLI arguments.
+Each takes typed configs and paths and returns a typed result with the paths it wrote;
+library code never reads CLI arguments. A step that shows progress takes ``progress``: called
+as ``progress(stage)`` around each stage, it returns a context manager that yields the
+stage's callback (see :data:`StageProgress`).
 
 - :func:`views`: source views and depth ranges of every image into ``views.json``.
 - :func:`depth_maps`: per reference image depth, confidence and preview, ``views.json`` entries
   (with ``extra["processed"]``: the image grid and ``K`` the depth maps are in) and
-  ``run.json``; resumable (see ``inference/outputs.py``).
+  ``run.json``; resumable (see ``inference/outputs.py``). Takes a loaded scene.
+- :func:`depth`: :func:`depth_maps` from a project path (the ``depth`` command's step).
+- :func:`adapt`: per-project fine-tuning of the network (``training.adapt``).
 - :func:`fuse`: the fusion stage on the depth maps of an output folder.
-- :func:`reconstruct`: both, from a project path.
+- :func:`reconstruct`: adapt (optional), depth, then fusion, from a project path.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -29,6 +35,16 @@ from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.scene.model import Scene
 
 log = logging.getLogger(__name__)
+
+#: ``progress(stage)`` for a stage (``"adapt"``, ``"depth"`` or ``"fusion"``): a context manager
+#: held while the stage runs, yielding its callback: ``on_step(info: dict)`` for adapt (see
+#: ``training.adapt.adapt``), ``on_progress(event: ProgressEvent)`` for depth,
+#: ``on_progress(done: int, total: int, name: str)`` for fusion (or None: no callback).
+StageProgress = Callable[[str], AbstractContextManager[Callable[..., None] | None]]
+
+
+def _stage(progress: StageProgress | None, name: str) -> AbstractContextManager:
+    return nullcontext(None) if progress is None else progress(name)
 
 
 def default_weights() -> Path:
@@ -251,6 +267,74 @@ def _summary_dict(summary: RunSummary, seconds: float) -> dict[str, Any]:
             "finished": datetime.now(timezone.utc).isoformat()}
 
 
+@dataclass
+class DepthResult:
+    """What :func:`depth` did: the loaded scene, the indices into ``scene.views`` of the
+    references asked for (None: every image) and the run's summary."""
+
+    scene: Scene
+    refs: list[int] | None
+    summary: RunSummary
+
+    @property
+    def names(self) -> list[str] | None:
+        """The names of the references asked for (None: every image)."""
+        return None if self.refs is None else [self.scene.views[i].name for i in self.refs]
+
+
+def depth(
+    project: Path,
+    images: Path | None = None,
+    out: Path | None = None,
+    refs: Sequence[str | int] | None = None,
+    config: InferenceConfig | None = None,
+    weights: Path | None = None,
+    overwrite: bool = False,
+    progress: StageProgress | None = None,
+    cluster=None,
+) -> DepthResult:
+    """Depth maps of ``refs`` (ids or names; None: every image) of ``project`` into ``out``
+    (default ``PROJECT/aacvp``): checks the weights, loads the project (an unreadable image
+    fails alone), resolves ``refs`` and runs :func:`depth_maps` inside ``progress("depth")``."""
+    resolve_weights(weights)
+    scene, out_dir = open_project(project, images, out)
+    indices = resolve_refs(scene, refs)
+    with _stage(progress, "depth") as on_progress:
+        summary = depth_maps(scene, out_dir, indices, config, weights, overwrite, on_progress,
+                             cluster)
+    return DepthResult(scene, indices, summary)
+
+
+def adapt(project: Path, out: Path | None = None, images: Path | None = None,
+          weights: Path | None = None, config=None, threads: int | None = None,
+          resume: bool = False, progress: StageProgress | None = None):
+    """Fine-tune ``weights`` (default: the shipped file) on ``project``'s own images and sparse
+    points into the run folder ``out`` (default ``PROJECT/aacvp``); returns the
+    ``training.adapt.AdaptResult`` (``.kept``: ``.path`` holds the adapted weights).
+
+    ``config`` is an ``AdaptConfig`` (its ``device`` may be ``auto``); ``threads``: torch CPU
+    threads (None or 0: leave torch's default). The input errors (project, device, weights,
+    too few sparse points) are raised before ``progress("adapt")`` is entered.
+    """
+    import torch
+
+    from aacvp_cli.inference.engine import resolve_device
+    from aacvp_cli.training.adapt import adapt as fine_tune
+    from aacvp_cli.training.adapt import prepare_project
+    from aacvp_cli.training.config import AdaptConfig
+
+    if threads:
+        torch.set_num_threads(threads)
+    out_dir = output_dir(project, images, out)
+    config = config or AdaptConfig()
+    config = dataclasses.replace(config, device=str(resolve_device(config.device)))
+    resolve_weights(weights)
+    prepared = prepare_project(project, out_dir, config, images)
+    with _stage(progress, "adapt") as on_step:
+        return fine_tune(project, out_dir, config, weights=weights, images=images,
+                         on_step=on_step, prepared=prepared, resume=resume)
+
+
 def fuse(project: Path, out_dir: Path, config=None, *, images: Path | None = None,
          refs: Sequence[str] | None = None, device: str = "cpu", scene: Scene | None = None,
          on_progress: Callable[[int, int, str], None] | None = None, cloud: Path | None = None,
@@ -285,11 +369,12 @@ def fuse(project: Path, out_dir: Path, config=None, *, images: Path | None = Non
 
 @dataclass
 class ReconstructResult:
-    """The depth run's summary and the fusion result (None with ``fuse_cloud=False`` or when
-    no depth map is there)."""
+    """The depth run's summary, the fusion result (None with ``fuse_cloud=False`` or when no
+    depth map is there) and the adaptation's result (None without ``adapt_config``)."""
 
     depth: RunSummary
     fusion: Any = None
+    adapted: Any = None
 
     @property
     def cloud(self) -> Path | None:
@@ -306,23 +391,39 @@ def reconstruct(
     overwrite: bool = False,
     fuse_cloud: bool = True,
     fusion_config=None,
-    on_progress: Callable[[ProgressEvent], None] | None = None,
     cluster=None,
+    adapt_config=None,
+    progress: StageProgress | None = None,
+    on_stage: Callable[[str, Any], None] | None = None,
 ) -> ReconstructResult:
     """Depth maps of every image (or of ``refs``: ids or names) of ``project``, then fusion.
 
-    Fusion runs when ``fuse_cloud`` and at least one depth map is there.
+    ``adapt_config`` (an ``AdaptConfig``): first :func:`adapt` the network on the project
+    (with ``config``'s threads); its weights replace ``weights`` when they were kept.
+    Fusion runs when ``fuse_cloud`` and at least one depth map is there; with ``cluster``
+    (``RayOptions``) both depth and fusion run on Ray. ``progress`` is entered around each
+    stage; ``on_stage(stage, result)`` is called as each one ends, with the ``AdaptResult``,
+    the depth ``RunSummary`` or the ``FusionResult``.
     """
-    resolve_weights(weights)
-    scene, out_dir = open_project(project, images, out)
-    indices = resolve_refs(scene, refs)
-    summary = depth_maps(scene, out_dir, indices, config, weights, overwrite, on_progress,
-                         cluster)
-    result = ReconstructResult(summary)
+    config = config or InferenceConfig()
+    done = on_stage or (lambda stage, result: None)
+    adapted = None
+    if adapt_config is not None:
+        adapted = adapt(project, out, images, weights, adapt_config, config.threads,
+                        progress=progress)
+        done("adapt", adapted)
+        if adapted.kept:
+            weights = Path(adapted.path)
+    run = depth(project, images, out, refs, config, weights, overwrite, progress, cluster)
+    summary = run.summary
+    done("depth", summary)
+    result = ReconstructResult(summary, adapted=adapted)
     if fuse_cloud and (summary.done or summary.skipped):
-        names = None if indices is None else [scene.views[i].name for i in indices]
-        result.fusion = fuse(project, out_dir, fusion_config, images=images, refs=names,
-                             device=fusion_device(summary.device), scene=scene)
+        with _stage(progress, "fusion") as on_progress:
+            result.fusion = fuse(project, summary.out_dir, fusion_config, images=images,
+                                 refs=run.names, device=fusion_device(summary.device),
+                                 scene=run.scene, on_progress=on_progress, cluster=cluster)
+        done("fusion", result.fusion)
     return result
 
 
