@@ -7,7 +7,6 @@ from typing import Annotated
 
 import typer
 
-from aacvp_cli.cli.console import console, make_progress
 from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import (
     DeviceOpt,
@@ -17,6 +16,7 @@ from aacvp_cli.cli.options import (
     ThreadsOpt,
     WeightsOpt,
 )
+from aacvp_cli.cli.render import StageBars, print_adapt
 from aacvp_cli.training.config import AdaptConfig
 
 #: The defaults of every adapt option (the CLI never restates them).
@@ -24,44 +24,6 @@ ADAPT = AdaptConfig()
 ProjectArg = Annotated[Path, typer.Argument(help="COLMAP project (default: the current folder).")]
 MinutesOpt = Annotated[float, typer.Option("--minutes", min=0.01,
                                            help="Time budget of the fine-tuning.")]
-
-
-def run_adapt(project: Path, out: Path | None, images: Path | None, weights: Path | None,
-              minutes: float, device: str = "auto", threads: int | None = None,
-              held_out: float = ADAPT.held_out, photometric: float = ADAPT.photometric,
-              seed: int = ADAPT.seed, resume: bool = False):
-    """Adapt under a progress bar and print before/after; returns the ``AdaptResult``."""
-    import torch
-
-    from aacvp_cli.inference.engine import resolve_device
-    from aacvp_cli.pipeline import output_dir, resolve_weights
-    from aacvp_cli.training.adapt import adapt, prepare_project
-
-    if threads:
-        torch.set_num_threads(threads)
-    out_dir = output_dir(project, images, out)
-    cfg = AdaptConfig(minutes=minutes, held_out=held_out, photometric=photometric, seed=seed,
-                      device=str(resolve_device(device)))
-    resolve_weights(weights)
-    prepared = prepare_project(project, out_dir, cfg, images)
-    with make_progress() as progress:
-        task = progress.add_task("adapting", total=60 * minutes, status="")
-
-        def on_step(info: dict) -> None:
-            progress.update(task, completed=min(info["elapsed"], 60 * minutes), status=(
-                f"it {info['iteration']}  loss {info['loss']:.3f}  held-out within 1 % "
-                f"{info['score']:.3f} (before {info['before']:.3f})"))
-
-        result = adapt(project, out_dir, cfg, weights=weights, images=images, on_step=on_step,
-                       prepared=prepared, resume=resume)
-    verdict = ("[green]kept[/green]: " + str(result.path)) if result.kept else (
-        "[yellow]not kept[/yellow]: the held-out score did not improve; the original weights "
-        "stay in use")
-    console.print(
-        f"held-out sparse points within 1 %: {result.before:.3f} before, {result.after:.3f} "
-        f"after ({result.iterations} iterations, {result.minutes:.1f} min, "
-        f"{result.held_out_points:,} held-out points); {verdict}", highlight=False)
-    return result
 
 
 @handle_errors
@@ -89,8 +51,12 @@ def adapt_command(
     Writes OUT/adapted.pt (only when the held-out sparse points score better than before)
     and OUT/adapt.json; use it with --weights OUT/adapted.pt, or run reconstruct --adapt.
     """
-    run_adapt(project, out, images, weights, minutes, device, threads, held_out, photometric,
-              seed, resume)
+    from aacvp_cli.pipeline import adapt
+
+    config = AdaptConfig(minutes=minutes, held_out=held_out, photometric=photometric, seed=seed,
+                         device=device)
+    print_adapt(adapt(project, out, images, weights, config, threads, resume,
+                      progress=StageBars(adapt_minutes=minutes)))
 
 
 def register(app: typer.Typer) -> None:

@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
-from aacvp_cli.cli.console import console, make_progress, state
+from aacvp_cli.cli.console import console, state
 from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import (
     CpusPerWorkerOpt,
@@ -29,6 +29,7 @@ from aacvp_cli.cli.options import (
     ray_options,
     renamed,
 )
+from aacvp_cli.cli.render import StageBars
 from aacvp_cli.config import FusionConfig
 from aacvp_cli.errors import InputError
 
@@ -133,11 +134,11 @@ def fuse_command(
 def _fuse(project: Path, out: Path | None, run: Path | None, images: Path | None, config,
           device: str, threads: int | None, cluster=None):
     """Check the folders, then run the fusion stage under a progress bar."""
-    from aacvp_cli.fusion.fuse import cloud_target, run_fusion
+    from aacvp_cli.fusion.fuse import cloud_target
     from aacvp_cli.inference.engine import set_threads
     from aacvp_cli.io.atomic import ensure_writable_dir
     from aacvp_cli.io.layout import OutputLayout, default_output_dir
-    from aacvp_cli.pipeline import fusion_device
+    from aacvp_cli.pipeline import fuse, fusion_device
     from aacvp_cli.scene.colmap import resolve_project
 
     paths = resolve_project(project, images)
@@ -148,19 +149,9 @@ def _fuse(project: Path, out: Path | None, run: Path | None, images: Path | None
     ensure_writable_dir(run_dir)
     target = cloud_target(out if out is not None else OutputLayout(run_dir).cloud)
     set_threads(threads)
-    with make_progress(transient=True) as progress:
-        task = progress.add_task("fusion", total=None, status="")
-
-        def on_progress(done: int, total: int, name: str) -> None:
-            progress.update(task, completed=done, total=total, status=name)
-
-        if cluster is not None:
-            from aacvp_cli.pipeline import fuse
-
-            return fuse(project, run_dir, config, images=images, device=fusion_device(device),
-                        cloud=target, cluster=cluster)
-        return run_fusion(project, run_dir, config, images=images,
-                          device=fusion_device(device), on_progress=on_progress, cloud=target)
+    with StageBars(transient=True)("fusion") as on_progress:
+        return fuse(project, run_dir, config, images=images, device=fusion_device(device),
+                    on_progress=on_progress, cloud=target, cluster=cluster)
 
 
 @handle_errors
