@@ -6,8 +6,6 @@ command runs.
 
 from __future__ import annotations
 
-import json
-import math
 from pathlib import Path
 from typing import Annotated
 
@@ -16,6 +14,7 @@ import typer
 from aacvp_cli.cli.console import image_progress, stdout_console
 from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import ImagesOpt, JsonOpt, ProjectArg, RunOpt
+from aacvp_cli.cli.tables import cloud_table, depth_table, fmt, print_json, sparse_table
 from aacvp_cli.errors import InputError
 
 eval_app = typer.Typer(
@@ -27,65 +26,10 @@ eval_app = typer.Typer(
 BBox = tuple[float, float, float, float, float, float]
 
 
-def _fmt(value, digits: int = 4, percent: bool = False) -> str:
-    """A number for a table: shares (``percent``) as fractions with 3 decimals; NaN as ``-``."""
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "-"
-    return f"{value:.3f}" if percent else f"{value:.{digits}g}"
-
-
-def _table(columns, left=("image",)):
-    from rich import box
-    from rich.table import Table
-
-    table = Table(box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False, collapse_padding=True)
-    for column in columns:
-        table.add_column(column, justify="left" if column in left else "right",
-                         no_wrap=column not in left, overflow="fold")
-    return table
-
-
-def _json(data: dict) -> None:
-    def clean(obj):
-        if isinstance(obj, float) and not math.isfinite(obj):
-            return None
-        if isinstance(obj, dict):
-            return {k: clean(v) for k, v in obj.items()}
-        if isinstance(obj, list):
-            return [clean(v) for v in obj]
-        return obj
-
-    typer.echo(json.dumps(clean(data), indent=2))
-
-
 def _existing(path: Path, what: str) -> Path:
     if not path.exists():
         raise InputError(f"The {what} {path} does not exist; check the path.")
     return path
-
-
-def _length(metres: float) -> str:
-    return f"<{metres * 100:g}cm" if metres < 1 else f"<{metres:g}m"
-
-
-def _depth_table(report):
-    thresholds = report.overall.thresholds
-    columns = ["image", "AbsRel", "RMSE", "MAE", "d<1.25", "<1%"]
-    columns += [_length(t) for t in thresholds] + ["complete"]
-    table = _table(columns)
-
-    def cells(summary):
-        out = [_fmt(summary[k]) for k in ("abs_rel", "rmse", "mae")]
-        shares = ["delta_1.25", "within_1pct"] + [f"within_{t:g}m" for t in thresholds]
-        out += [_fmt(summary[k], percent=True) for k in shares]
-        return out + [_fmt(summary["completeness"], percent=True)]
-
-    for item in report.images:
-        name = item.name if item.status == "ok" else f"{item.name} *"
-        table.add_row(name, *cells(item.sums.summary()))
-    table.add_section()
-    table.add_row(f"[bold]overall[/bold] ({len(report.images)})", *cells(report.overall.summary()))
-    return table
 
 
 @eval_app.command("depth")
@@ -120,42 +64,13 @@ def eval_depth(
         report = evaluate_depth(pred, gt, gt_scale=gt_scale, thresholds=levels,
                                 min_conf=min_conf, on_image=on_image)
     if json_out:
-        _json(report.to_dict())
+        print_json(report.to_dict())
         return
-    stdout_console.print(_depth_table(report))
+    stdout_console.print(depth_table(report))
     missing = [i.name for i in report.images if i.status != "ok"]
     if missing:
         stdout_console.print(f"* {len(missing)} without a prediction: counted against "
                              "completeness.", highlight=False)
-
-
-def _cloud_table(summary: dict):
-    from rich.table import Table
-
-    table = Table(show_edge=False, pad_edge=False, show_header=False)
-    table.add_column("metric")
-    table.add_column("value", justify="right")
-    cut = "none" if summary["max_dist"] is None else _fmt(summary["max_dist"])
-    share = {k: _fmt(summary[k], percent=True) for k in ("accuracy_outliers",
-             "completeness_outliers", "precision", "recall", "f_score")}
-    auto = " (auto: 0.5% of the reference diagonal)" if summary["threshold_auto"] else ""
-    rows = [
-        ("points", f"{summary['pred_points']:,} predicted, {summary['ref_points']:,} "
-                   f"reference ({summary['reference']})"),
-        ("accuracy mean / median", f"{_fmt(summary['accuracy_mean'])} / "
-                                   f"{_fmt(summary['accuracy_median'])}"),
-        ("completeness mean / median", f"{_fmt(summary['completeness_mean'])} / "
-                                       f"{_fmt(summary['completeness_median'])}"),
-        ("overall (acc + comp) / 2", _fmt(summary["overall"])),
-        (f"outliers above cut-off {cut}",
-         f"{share['accuracy_outliers']} / {share['completeness_outliers']}"),
-        (f"threshold{auto}", _fmt(summary["threshold"])),
-        ("precision / recall", f"{share['precision']} / {share['recall']}"),
-        ("F-score", share["f_score"]),
-    ]
-    for name, value in rows:
-        table.add_row(name, value)
-    return table
 
 
 @eval_app.command("cloud")
@@ -184,70 +99,17 @@ def eval_cloud(
     json_out: JsonOpt = False,
 ) -> None:
     """A cloud against a reference: accuracy, completeness, overall, precision/recall/F-score."""
-    from aacvp_cli.evaluation.cloud import evaluate_cloud
+    from aacvp_cli.evaluation.cloud import cloud_evaluation
 
-    camera = _plot_camera(project, plot_camera) if plot_camera is not None else None
-    if plot is not None:
-        from aacvp_cli.io.atomic import ensure_writable_dir
-
-        ensure_writable_dir(plot)
-    result, pred_xyz, ref_xyz = evaluate_cloud(pred, gt, threshold=threshold, max_dist=max_dist,
-                                               bbox=bbox, samples=samples)
-    summary = result.summary()
-    if plot is not None:
-        from aacvp_cli.evaluation.cloud_plot import write_error_image, write_histogram
-
-        write_histogram(plot / "histogram.png", result.accuracy, result.completeness,
-                        result.threshold, max_dist)
-        write_error_image(plot / "error.png", pred_xyz, result.accuracy, ref_xyz,
-                          result.completeness, result.threshold, camera)
-        summary["plots"] = [str(plot / "histogram.png"), str(plot / "error.png")]
+    summary = cloud_evaluation(pred, gt, threshold=threshold, max_dist=max_dist, bbox=bbox,
+                               samples=samples, plot=plot, plot_camera=plot_camera,
+                               project=project).summary
     if json_out:
-        _json(summary)
+        print_json(summary)
         return
-    stdout_console.print(_cloud_table(summary))
+    stdout_console.print(cloud_table(summary))
     if plot is not None:
         stdout_console.print(f"Plots: {', '.join(summary['plots'])}", highlight=False)
-
-
-def _plot_camera(project: Path, image: str):
-    """``(K, cam_from_world, (W, H))`` of one registered image (distortion ignored)."""
-    import numpy as np
-
-    from aacvp_cli.scene.colmap import read_reconstruction, registered_images, resolve_project
-
-    rec = read_reconstruction(resolve_project(project).model_dir)
-    for im in registered_images(rec):
-        if im.name == image or str(im.image_id) == image:
-            cam = rec.cameras[im.camera_id]
-            cam_from_world = np.eye(4)
-            cam_from_world[:3, :] = im.cam_from_world().matrix()
-            K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
-            return K, cam_from_world, (int(cam.width), int(cam.height))
-    raise InputError(f"The image '{image}' is not a registered image of {project}; run "
-                     "`aacvp views` to list them.")
-
-
-def _sparse_table(report):
-    table = _table(("image", "obs", "coverage", "<1%", "<2%", "<5%", "median rel", "flag"),
-                   left=("image", "flag"))
-
-    def cells(item):
-        row = item.to_dict()
-        return [f"{item.observations:,}", _fmt(row["coverage"], percent=True),
-                _fmt(row["within_1pct"], percent=True), _fmt(row["within_2pct"], percent=True),
-                _fmt(row["within_5pct"], percent=True), _fmt(row["median_rel"], 3)]
-
-    for item in report.images:
-        flag = "[red]DISTRUST[/red]" if item.flagged else ("" if item.status == "ok"
-                                                           else item.status)
-        if item.status == "missing":
-            flag = "[red]no depth map[/red]"
-        table.add_row(item.name, *cells(item), flag)
-    table.add_section()
-    table.add_row("[bold]overall[/bold]", *cells(report.overall),
-                  f"{sum(i.flagged for i in report.images)} flagged")
-    return table
 
 
 @eval_app.command("sparse")
@@ -278,13 +140,13 @@ def eval_sparse(
         report = sparse_check(project, run, images=images, flag_drop=flag_drop,
                               skip_missing=skip_missing, on_image=on_image)
     if json_out:
-        _json(report.to_dict())
+        print_json(report.to_dict())
         return
-    stdout_console.print(_sparse_table(report))
+    stdout_console.print(sparse_table(report))
     baseline = report.overall.to_dict()["baseline_within_1pct"]
     stdout_console.print(
-        f"one constant depth per image would score {_fmt(baseline, percent=True)} within 1%; "
-        f"median image within 1%: {_fmt(report.median_within_1pct, percent=True)}; flagged "
+        f"one constant depth per image would score {fmt(baseline, percent=True)} within 1%; "
+        f"median image within 1%: {fmt(report.median_within_1pct, percent=True)}; flagged "
         f"images are more than {flag_drop:.0%} below it or have no depth map."
         + (f" {len(report.skipped)} images without a depth map left out." if report.skipped
            else ""), highlight=False)

@@ -183,3 +183,46 @@ def evaluate_cloud(pred: Path, ref: Path, threshold: float | None = None,
                          threshold=float(threshold), max_dist=max_dist,
                          reference_kind=kind, threshold_auto=auto)
     return result, pred_xyz, ref_xyz
+
+
+@dataclass
+class CloudEvaluation:
+    """What :func:`cloud_evaluation` measured: the :class:`CloudResult`, its summary (with
+    ``"plots"``, the written paths as strings, when plots were asked for) and those paths."""
+
+    result: CloudResult
+    summary: dict
+    plots: list[Path]
+
+
+def cloud_evaluation(pred: Path, ref: Path, threshold: float | None = None,
+                     max_dist: float | None = None, bbox: tuple[float, ...] | None = None,
+                     samples: int = MESH_SAMPLES, plot: Path | None = None,
+                     plot_camera: str | None = None,
+                     project: Path = Path(".")) -> CloudEvaluation:
+    """The step of ``aacvp eval cloud``: :func:`evaluate_cloud`, and with ``plot`` (a folder)
+    ``histogram.png`` and ``error.png`` in it, the latter drawn through the camera of the
+    registered image ``plot_camera`` (name or id) of ``project`` when given (checked first)."""
+    camera = None
+    if plot_camera is not None:
+        from aacvp_cli.evaluation.cloud_plot import image_camera
+
+        camera = image_camera(project, plot_camera)
+    if plot is not None:
+        from aacvp_cli.io.atomic import ensure_writable_dir
+
+        ensure_writable_dir(plot)
+    result, pred_xyz, ref_xyz = evaluate_cloud(pred, ref, threshold=threshold, max_dist=max_dist,
+                                               bbox=bbox, samples=samples)
+    summary = result.summary()
+    plots: list[Path] = []
+    if plot is not None:
+        from aacvp_cli.evaluation.cloud_plot import write_error_image, write_histogram
+
+        plots = [Path(plot) / "histogram.png", Path(plot) / "error.png"]
+        write_histogram(plots[0], result.accuracy, result.completeness, result.threshold,
+                        max_dist)
+        write_error_image(plots[1], pred_xyz, result.accuracy, ref_xyz, result.completeness,
+                          result.threshold, camera)
+        summary["plots"] = [str(path) for path in plots]
+    return CloudEvaluation(result, summary, plots)

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from aacvp_cli.errors import InputError
 from aacvp_cli.io.atomic import atomic_write_bytes
 
 BINS = 60
@@ -134,6 +135,23 @@ def _panel_camera(xyz, dist, top, camera):
         uv = (cam @ K.T)[:, :2] / cam[:, 2:3] * scale
     uv = np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0)
     return splat(uv, cam[:, 2], error_colours(dist, top), size)
+
+
+def image_camera(project: Path, image: str):
+    """``(K, cam_from_world, (W, H))`` of one registered image (name or id) of ``project``, for
+    :func:`write_error_image` (distortion ignored)."""
+    from aacvp_cli.scene.colmap import read_reconstruction, registered_images, resolve_project
+
+    rec = read_reconstruction(resolve_project(project).model_dir)
+    for im in registered_images(rec):
+        if im.name == image or str(im.image_id) == image:
+            cam = rec.cameras[im.camera_id]
+            cam_from_world = np.eye(4)
+            cam_from_world[:3, :] = im.cam_from_world().matrix()
+            K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
+            return K, cam_from_world, (int(cam.width), int(cam.height))
+    raise InputError(f"The image '{image}' is not a registered image of {project}; run "
+                     "`aacvp views` to list them.")
 
 
 def write_error_image(path: Path, pred_xyz, accuracy, ref_xyz, completeness, threshold: float,
