@@ -91,6 +91,18 @@ def test_error_paths(synthetic, tmp_path):
                            "--threshold", "-1"), "--threshold")
 
 
+def test_eval_cloud_plot_through_a_registered_camera(synthetic, tmp_path):
+    ref = np.random.default_rng(1).uniform(-1, 1, (2000, 3)) + [0, 0, 4]
+    write_ply(tmp_path / "ref.ply", ref)
+    result = run("eval", "cloud", tmp_path / "ref.ply", tmp_path / "ref.ply", "--plot",
+                 tmp_path / "plots", "--plot-camera", "0001.png", "--project",
+                 synthetic / "proj")
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "plots" / "error.png").is_file() and "Plots:" in result.stdout
+    assert_input_error(run("eval", "cloud", tmp_path / "ref.ply", tmp_path / "ref.ply",
+                           "--plot", tmp_path / "plots", "--plot-camera", "nope.png",
+                           "--project", synthetic / "proj"), "nope.png", "registered")
+
 def test_importing_the_module_stays_cheap():
     code = ("import sys, aacvp_cli.cli.eval; "
             "print(any(m.split('.')[0] in ('torch', 'open3d', 'numpy') for m in sys.modules))")
