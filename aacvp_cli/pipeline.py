@@ -12,7 +12,9 @@ stage's callback (see :data:`StageProgress`).
   ``run.json``; resumable (see ``inference/outputs.py``). Takes a loaded scene.
 - :func:`depth`: :func:`depth_maps` from a project path (the ``depth`` command's step).
 - :func:`adapt`: per-project fine-tuning of the network (``training.adapt``).
-- :func:`fuse`: the fusion stage on the depth maps of an output folder.
+- :func:`fuse_maps`: the fusion stage on the depth maps of a run folder.
+- :func:`fuse`: :func:`fuse_maps` on a project's run folder, checked first (the ``fuse``
+  command's step).
 - :func:`reconstruct`: adapt (optional), depth, then fusion, from a project path.
 """
 
@@ -78,15 +80,22 @@ def check_config(config: InferenceConfig) -> None:
         raise InputError(f"--tile must be at least 16 pixels, not {config.tile}.")
 
 
-def output_dir(project: Path, images: Path | None = None, out: Path | None = None) -> Path:
-    """The run folder of a project (``out``, default ``PROJECT/aacvp``), created and checked
-    writable; ``InputError`` when the project or the folder is unusable."""
-    from aacvp_cli.io.atomic import ensure_writable_dir
+def run_folder(project: Path, images: Path | None = None, run: Path | None = None) -> Path:
+    """The run folder of a project: ``run``, default ``PROJECT/aacvp`` (neither created nor
+    checked); ``InputError`` when the project is unusable."""
     from aacvp_cli.io.layout import default_output_dir
     from aacvp_cli.scene.colmap import resolve_project
 
     paths = resolve_project(project, images)
-    return ensure_writable_dir(Path(out) if out is not None else default_output_dir(paths.root))
+    return Path(run) if run is not None else default_output_dir(paths.root)
+
+
+def output_dir(project: Path, images: Path | None = None, out: Path | None = None) -> Path:
+    """The run folder of a project (``out``, default ``PROJECT/aacvp``), created and checked
+    writable; ``InputError`` when the project or the folder is unusable."""
+    from aacvp_cli.io.atomic import ensure_writable_dir
+
+    return ensure_writable_dir(run_folder(project, images, out))
 
 
 def open_project(project: Path, images: Path | None = None, out: Path | None = None,
@@ -335,10 +344,11 @@ def adapt(project: Path, out: Path | None = None, images: Path | None = None,
                          on_step=on_step, prepared=prepared, resume=resume)
 
 
-def fuse(project: Path, out_dir: Path, config=None, *, images: Path | None = None,
-         refs: Sequence[str] | None = None, device: str = "cpu", scene: Scene | None = None,
-         on_progress: Callable[[int, int, str], None] | None = None, cloud: Path | None = None,
-         cluster=None):
+def fuse_maps(project: Path, out_dir: Path, config=None, *, images: Path | None = None,
+              refs: Sequence[str] | None = None, device: str = "cpu",
+              scene: Scene | None = None,
+              on_progress: Callable[[int, int, str], None] | None = None,
+              cloud: Path | None = None, cluster=None):
     """Fuse the depth maps in ``out_dir`` into a cloud (default ``scene.ply``) with the fusion
     stage's ``run_fusion``; returns its ``FusionResult`` (``.cloud`` is the path).
 
@@ -365,6 +375,36 @@ def fuse(project: Path, out_dir: Path, config=None, *, images: Path | None = Non
     return run_fusion(Path(project), Path(out_dir), config or FusionConfig(), images=images,
                       refs=None if refs is None else list(refs), device=device,
                       on_progress=on_progress, cloud=cloud, scene=scene)
+
+
+def fuse(project: Path, run: Path | None = None, config=None, *, images: Path | None = None,
+         cloud: Path | None = None, device: str = "cpu", threads: int | None = None,
+         progress: StageProgress | None = None, cluster=None):
+    """Fuse the depth maps of ``project``'s run folder ``run`` (default ``PROJECT/aacvp``) into
+    ``cloud`` (default ``RUN/scene.ply``): the ``fuse`` command's step.
+
+    Checks first that the run folder holds a ``depth/`` folder and is writable and that
+    ``cloud`` is a usable ``.ply`` path (``InputError`` otherwise), sets the torch CPU
+    ``threads`` (None: leave them), then runs :func:`fuse_maps` inside ``progress("fusion")``
+    on the device that ``device`` (``cpu``, ``cuda``, ``auto``...) names (see
+    :func:`fusion_device`). ``config``: a ``FusionConfig`` (default: its defaults); ``cluster``
+    (``RayOptions``): fuse by clusters on Ray. Returns the ``FusionResult``.
+    """
+    from aacvp_cli.fusion.fuse import cloud_target
+    from aacvp_cli.inference.engine import set_threads
+    from aacvp_cli.io.atomic import ensure_writable_dir
+
+    run_dir = run_folder(project, images, run)
+    layout = OutputLayout(run_dir)
+    if not layout.depth_dir.is_dir():
+        raise InputError(f"No depth/ folder in {run_dir}; run `aacvp depth` or `aacvp "
+                         "reconstruct` first, or pass --run DIR with the folder that holds it.")
+    ensure_writable_dir(run_dir)
+    target = cloud_target(cloud if cloud is not None else layout.cloud)
+    set_threads(threads)
+    with _stage(progress, "fusion") as on_progress:
+        return fuse_maps(project, run_dir, config, images=images, device=fusion_device(device),
+                         on_progress=on_progress, cloud=target, cluster=cluster)
 
 
 @dataclass
@@ -420,9 +460,10 @@ def reconstruct(
     result = ReconstructResult(summary, adapted=adapted)
     if fuse_cloud and (summary.done or summary.skipped):
         with _stage(progress, "fusion") as on_progress:
-            result.fusion = fuse(project, summary.out_dir, fusion_config, images=images,
-                                 refs=run.names, device=fusion_device(summary.device),
-                                 scene=run.scene, on_progress=on_progress, cluster=cluster)
+            result.fusion = fuse_maps(project, summary.out_dir, fusion_config, images=images,
+                                      refs=run.names, device=fusion_device(summary.device),
+                                      scene=run.scene, on_progress=on_progress,
+                                      cluster=cluster)
         done("fusion", result.fusion)
     return result
 

@@ -98,7 +98,7 @@ def fuse_command(
     num_neighbours: NeighboursOpt = FUSION.num_neighbours,
     voxel: Annotated[float | None, typer.Option("--voxel", help="Voxel size (scene units) to "
                      "downsample the cloud to.")] = FUSION.voxel,
-    mask_dir: MaskDirOpt = None,
+    mask_dir: MaskDirOpt = FUSION.mask_dir,
     filtered_depth: Annotated[bool, typer.Option("--filtered-depth", help="Also write "
                               "RUN/filtered/<name>.pfm (rejected pixels zeroed).")
                               ] = FUSION.filtered_depth,
@@ -115,6 +115,8 @@ def fuse_command(
 
     Per image it also writes RUN/masks/<name>.png (the pixels that are in the cloud).
     """
+    from aacvp_cli.pipeline import fuse
+
     config = FusionConfig(min_conf=min_conf, min_texture=min_texture,
                           max_color_diff=max_color_diff, max_image_error=max_image_error,
                           max_reproj=max_reproj,
@@ -124,34 +126,12 @@ def fuse_command(
                           filtered_depth=filtered_depth, preview=preview)
     run = renamed(run, work, "--run", "--work")
     cluster = ray_options(ray, ray_address, workers, cpus_per_worker, 0.0)
-    result = _fuse(project, ply, run, images, config, device, threads, cluster)
+    result = fuse(project, run, config, images=images, cloud=ply, device=device,
+                  threads=threads, progress=StageBars(transient=True), cluster=cluster)
     if not state.quiet:
         console.print(_summary(result), highlight=False, soft_wrap=True)
         if result.preview is not None:
             console.print(f"preview: {escape(str(result.preview))}", highlight=False)
-
-
-def _fuse(project: Path, out: Path | None, run: Path | None, images: Path | None, config,
-          device: str, threads: int | None, cluster=None):
-    """Check the folders, then run the fusion stage under a progress bar."""
-    from aacvp_cli.fusion.fuse import cloud_target
-    from aacvp_cli.inference.engine import set_threads
-    from aacvp_cli.io.atomic import ensure_writable_dir
-    from aacvp_cli.io.layout import OutputLayout, default_output_dir
-    from aacvp_cli.pipeline import fuse, fusion_device
-    from aacvp_cli.scene.colmap import resolve_project
-
-    paths = resolve_project(project, images)
-    run_dir = Path(run) if run is not None else default_output_dir(paths.root)
-    if not OutputLayout(run_dir).depth_dir.is_dir():
-        raise InputError(f"No depth/ folder in {run_dir}; run `aacvp depth` or `aacvp "
-                         "reconstruct` first, or pass --run DIR with the folder that holds it.")
-    ensure_writable_dir(run_dir)
-    target = cloud_target(out if out is not None else OutputLayout(run_dir).cloud)
-    set_threads(threads)
-    with StageBars(transient=True)("fusion") as on_progress:
-        return fuse(project, run_dir, config, images=images, device=fusion_device(device),
-                    on_progress=on_progress, cloud=target, cluster=cluster)
 
 
 @handle_errors
