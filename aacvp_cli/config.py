@@ -105,6 +105,21 @@ class FusionConfig:
 
 
 @dataclass(frozen=True)
+class MeshConfig:
+    """Screened Poisson surface of a fused cloud (``aacvp mesh``).
+
+    depth: octree depth (detail; memory grows about 4x a level); trim: the vertices in this
+    lowest density quantile are removed (0 keeps all).
+    """
+
+    depth: int = 9
+    trim: float = 0.05
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
 class InferenceConfig:
     """How depth maps of a project are computed (``aacvp depth`` / ``aacvp reconstruct``).
 

@@ -16,6 +16,7 @@ stage's callback (see :data:`StageProgress`).
 - :func:`fuse`: :func:`fuse_maps` on a project's run folder, checked first (the ``fuse``
   command's step).
 - :func:`reconstruct`: adapt (optional), depth, then fusion, from a project path.
+- :func:`mesh`: the Poisson surface of a fused cloud (``fusion.mesh``).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from aacvp_cli.config import InferenceConfig
+from aacvp_cli.config import InferenceConfig, MeshConfig
 from aacvp_cli.errors import AacvpError, InputError
 from aacvp_cli.inference.runner import ProgressEvent, RunSummary
 from aacvp_cli.io.layout import OutputLayout
@@ -475,3 +476,25 @@ def fusion_device(device: str) -> str:
 
     resolved = resolve_device(str(device))
     return str(resolved) if resolved.type == "cuda" else "cpu"
+
+
+def mesh(cloud: Path, ply: Path | None = None, config: MeshConfig | None = None,
+         threads: int | None = None):
+    """The screened Poisson surface of the fused ``cloud`` into ``ply`` (default
+    ``CLOUD_mesh.ply`` beside it): the ``mesh`` command's step; returns the
+    ``fusion.mesh.MeshResult``.
+
+    ``config``: a ``MeshConfig`` (default: its defaults); ``threads``: open3d's (None: every
+    core). ``InputError`` when the cloud is missing or ``ply`` would overwrite it.
+    """
+    from aacvp_cli.fusion.fuse import cloud_target
+    from aacvp_cli.fusion.mesh import poisson_mesh
+
+    cloud, config = Path(cloud), config or MeshConfig()
+    if not cloud.is_file():
+        raise InputError(f"The cloud {cloud} does not exist; run `aacvp fuse` first.")
+    target = cloud_target(ply if ply is not None else cloud.with_name(f"{cloud.stem}_mesh.ply"))
+    if target.resolve() == cloud.resolve():
+        raise InputError(f"--ply {target} would overwrite the input cloud; choose another path.")
+    return poisson_mesh(cloud, target, depth=config.depth, trim=config.trim,
+                        threads=-1 if threads is None else threads)

@@ -30,11 +30,10 @@ from aacvp_cli.cli.options import (
     renamed,
 )
 from aacvp_cli.cli.render import StageBars
-from aacvp_cli.config import FusionConfig
-from aacvp_cli.errors import InputError
+from aacvp_cli.config import FusionConfig, MeshConfig
 
-#: The defaults of every fusion option (the CLI never restates them).
-FUSION = FusionConfig()
+#: The defaults of every fusion and mesh option (the CLI never restates them).
+FUSION, MESH = FusionConfig(), MeshConfig()
 
 log = logging.getLogger("aacvp_cli.cli.fuse")
 
@@ -140,22 +139,15 @@ def mesh_command(
     ply: Annotated[Path | None, typer.Option("--ply", "--out", "-o", help="The mesh .ply to "
                    "write (default: CLOUD_mesh.ply beside the cloud).")] = None,
     depth: Annotated[int, typer.Option("--depth", help="Poisson octree depth (detail; memory "
-                     "grows about 4x a level).")] = 9,
+                     "grows about 4x a level).")] = MESH.depth,
     trim: Annotated[float, typer.Option("--trim", help="Remove the vertices in this lowest "
-                    "density quantile (0 keeps all).")] = 0.05,
+                    "density quantile (0 keeps all).")] = MESH.trim,
     threads: ThreadsOpt = None,
 ) -> None:
     """Screened Poisson surface of a fused cloud (open3d), trimmed by point density."""
-    from aacvp_cli.fusion.fuse import cloud_target
-    from aacvp_cli.fusion.mesh import poisson_mesh
+    from aacvp_cli.pipeline import mesh
 
-    if not cloud.is_file():
-        raise InputError(f"The cloud {cloud} does not exist; run `aacvp fuse` first.")
-    target = cloud_target(ply if ply is not None else cloud.with_name(f"{cloud.stem}_mesh.ply"))
-    if target.resolve() == cloud.resolve():
-        raise InputError(f"--ply {target} would overwrite the input cloud; choose another path.")
-    result = poisson_mesh(cloud, target, depth=depth, trim=trim,
-                          threads=-1 if threads is None else threads)
+    result = mesh(cloud, ply, MeshConfig(depth=depth, trim=trim), threads)
     if not state.quiet:
         console.print(f"[bold]{escape(str(result.path))}[/bold]: {result.vertices:,} vertices, "
                       f"{result.triangles:,} triangles ({result.removed:,} low-density "
