@@ -104,6 +104,47 @@ class FusionConfig:
         return asdict(self)
 
 
+_FUSION = FusionConfig()
+
+
+@dataclass(frozen=True)
+class MvsnetExportConfig:
+    """The MVSNet layout of a project (``aacvp export mvsnet``).
+
+    num_src: sources per reference in ``pair.txt``; depth_range: override of every reference's
+    range; num_depth: ``DEPTH_NUM`` of the cameras (``DEPTH_INTERVAL`` is the range over
+    ``num_depth - 1``); colmap_pixels: keep COLMAP's K (pixel centres at +0.5) instead of
+    MVSNet's integer centres.
+    """
+
+    num_src: int = 10
+    depth_range: tuple[float, float] | None = None
+    num_depth: int = 192
+    colmap_pixels: bool = False
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class ColmapExportConfig:
+    """The COLMAP dense workspace of a run's depth maps (``aacvp export colmap``).
+
+    min_conf, num_neighbours and mask_dir as in :class:`FusionConfig` (and its defaults):
+    depth below ``min_conf`` or outside the masks is written as 0, ``num_neighbours`` per image
+    go into ``patch-match.cfg``; sfm_pixels: keep the sparse model's K (pixel centres at +0.5)
+    instead of moving the principal point by -0.5 for COLMAP's dense code.
+    """
+
+    min_conf: float = _FUSION.min_conf
+    num_neighbours: int = _FUSION.num_neighbours
+    mask_dir: str | None = _FUSION.mask_dir
+    sfm_pixels: bool = False
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
 @dataclass(frozen=True)
 class MeshConfig:
     """Screened Poisson surface of a fused cloud (``aacvp mesh``).

@@ -17,6 +17,8 @@ stage's callback (see :data:`StageProgress`).
   command's step).
 - :func:`reconstruct`: adapt (optional), depth, then fusion, from a project path.
 - :func:`mesh`: the Poisson surface of a fused cloud (``fusion.mesh``).
+- :func:`export_mvsnet` / :func:`export_colmap`: a project (with its planned sources and
+  ranges) in the MVSNet layout; a run's depth maps as a COLMAP dense workspace.
 """
 
 from __future__ import annotations
@@ -31,7 +33,12 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from aacvp_cli.config import InferenceConfig, MeshConfig
+from aacvp_cli.config import (
+    ColmapExportConfig,
+    InferenceConfig,
+    MeshConfig,
+    MvsnetExportConfig,
+)
 from aacvp_cli.errors import AacvpError, InputError
 from aacvp_cli.inference.runner import ProgressEvent, RunSummary
 from aacvp_cli.io.layout import OutputLayout
@@ -46,8 +53,14 @@ log = logging.getLogger(__name__)
 StageProgress = Callable[[str], AbstractContextManager[Callable[..., None] | None]]
 
 
-def _stage(progress: StageProgress | None, name: str) -> AbstractContextManager:
-    return nullcontext(None) if progress is None else progress(name)
+#: ``progress(total)`` of a step that writes images one by one: a context manager held while
+#: it writes them (``total``: how many, None when not known before), yielding the callback
+#: ``on_image(name)`` called after each (or None: no callback).
+ImageProgress = Callable[[int | None], AbstractContextManager[Callable[[str], None] | None]]
+
+
+def _stage(progress: StageProgress | ImageProgress | None, arg) -> AbstractContextManager:
+    return nullcontext(None) if progress is None else progress(arg)
 
 
 def default_weights() -> Path:
@@ -498,3 +511,71 @@ def mesh(cloud: Path, ply: Path | None = None, config: MeshConfig | None = None,
         raise InputError(f"--ply {target} would overwrite the input cloud; choose another path.")
     return poisson_mesh(cloud, target, depth=config.depth, trim=config.trim,
                         threads=-1 if threads is None else threads)
+
+
+@dataclass
+class ExportResult:
+    """What an export step wrote: the folder and the number of images written into it."""
+
+    out_dir: Path
+    images: int
+
+
+def export_mvsnet(project: Path, out: Path, config: MvsnetExportConfig | None = None, *,
+                  images: Path | None = None, run: Path | None = None,
+                  progress: ImageProgress | None = None) -> ExportResult:
+    """``cams/*_cam.txt``, ``images/*.jpg``, ``pair.txt`` and ``image_names.txt`` of every
+    registered image of ``project`` into ``out``, as MVSNet-style tools read them (see
+    ``scene.export``): the ``export mvsnet`` command's step.
+
+    Loads the project (every image checked; ``run``, default ``PROJECT/aacvp``, is the run
+    folder it may undistort into), checks ``out`` is writable, plans the sources and depth
+    ranges (``config``: a ``MvsnetExportConfig``), then writes inside ``progress(total)``.
+    """
+    from aacvp_cli.io.atomic import ensure_writable_dir
+    from aacvp_cli.scene.export import export_mvsnet as write_mvsnet
+    from aacvp_cli.scene.plan import plan_references
+
+    config = config or MvsnetExportConfig()
+    scene, _ = open_project(project, images, run, check_images=True)
+    out_dir = ensure_writable_dir(out, "--out")
+    entries = plan_references(scene, num_src=config.num_src, depth_range=config.depth_range)
+    with _stage(progress, len(entries)) as on_image:
+        write_mvsnet(scene, entries, out_dir, num_depth=config.num_depth,
+                     colmap_pixels=config.colmap_pixels, on_image=on_image)
+    return ExportResult(out_dir, len(entries))
+
+
+def export_colmap(project: Path, out: Path, config: ColmapExportConfig | None = None, *,
+                  images: Path | None = None, run: Path | None = None,
+                  progress: ImageProgress | None = None) -> ExportResult:
+    """The COLMAP dense workspace (``images/``, ``sparse/``, ``stereo/``) of the depth maps in
+    ``project``'s run folder ``run`` (default ``PROJECT/aacvp``) into ``out`` (see
+    ``fusion.colmap_export``): the ``export colmap`` command's step.
+
+    Checks the mask folder of ``config`` (a ``ColmapExportConfig``) and that ``out`` is
+    writable, loads the project, then writes inside ``progress(None)``; ``InputError`` when no
+    image has a depth map.
+    """
+    from aacvp_cli.fusion.colmap_export import export_colmap_workspace
+    from aacvp_cli.io.atomic import ensure_writable_dir
+    from aacvp_cli.scene.colmap import load_scene
+
+    config = config or ColmapExportConfig()
+    run_dir = run_folder(project, images, run)
+    mask_dir = None if config.mask_dir is None else Path(config.mask_dir)
+    if mask_dir is not None and not mask_dir.is_dir():
+        raise InputError(f"The mask folder {mask_dir} given with --mask-dir does not exist.")
+    out_dir = ensure_writable_dir(out, "--out")
+    scene = load_scene(project, images=images, out_dir=run_dir)
+    written: list[str] = []
+    with _stage(progress, None) as on_image:
+        def on_written(name: str) -> None:
+            written.append(name)
+            if on_image is not None:
+                on_image(name)
+
+        export_colmap_workspace(scene, run_dir, out_dir, min_conf=config.min_conf,
+                                num_neighbours=config.num_neighbours, mask_dir=mask_dir,
+                                sfm_pixels=config.sfm_pixels, on_image=on_written)
+    return ExportResult(out_dir, len(written))
