@@ -136,23 +136,27 @@ def resolve_refs(scene: Scene, refs: Sequence[str | int] | None) -> list[int] | 
 @dataclass
 class ViewsResult:
     """What :func:`views` planned and wrote: the scene, one entry per reference (in
-    ``scene.views`` order), the ``views.json`` path, and the indices of the ``refs`` asked
-    about (None: all)."""
+    ``scene.views`` order), the ``views.json`` path, the indices of the ``refs`` asked
+    about (None: all) and, when asked for, each image's mean sparse reprojection error in
+    pixels by name (NaN: no observation) with the limit above which fusion leaves it out."""
 
     scene: Scene
     entries: list
     path: Path
     shown: list[int] | None = None
+    errors: dict[str, float] | None = None
+    error_limit: float | None = None
 
 
 def views(project: Path, images: Path | None = None, out: Path | None = None,
           num_src: int | None = None, depth_range: tuple[float, float] | None = None,
-          refs: Sequence[str] | None = None) -> ViewsResult:
+          refs: Sequence[str] | None = None, sparse_errors: bool = False) -> ViewsResult:
     """Source views and depth range of every registered image, written to ``views.json``.
 
     Entries a later stage added to an earlier ``views.json`` (the processed grid) are kept
     while they are still valid; an unreadable or foreign file is replaced. ``refs`` (ids or
-    names) are resolved before anything is written.
+    names) are resolved before anything is written. ``sparse_errors``: also measure each
+    image's sparse reprojection error (``scene.registration``; read again from the model).
     """
     from aacvp_cli.io.layout import OutputLayout
     from aacvp_cli.io.views_json import keep_extra, read_views_json, write_views_json
@@ -173,7 +177,14 @@ def views(project: Path, images: Path | None = None, out: Path | None = None,
         keep_extra(entries, previous)
     write_views_json(target, views_file(scene, entries, num_src))
     log.info("Wrote %s (%d references).", target, len(entries))
-    return ViewsResult(scene, entries, target, shown)
+    result = ViewsResult(scene, entries, target, shown)
+    if sparse_errors:
+        from aacvp_cli.scene.registration import error_limit, reprojection_errors
+
+        errors = reprojection_errors(scene)
+        result.error_limit = error_limit(errors)
+        result.errors = {view.name: float(e) for view, e in zip(scene.views, errors, strict=True)}
+    return result
 
 
 def _header(config: InferenceConfig, weights: Path, model, device, levels: int) -> dict:

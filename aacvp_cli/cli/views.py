@@ -69,20 +69,16 @@ def register(app: typer.Typer) -> None:
         """Pick source views and depth ranges for every image; write views.json."""
         from aacvp_cli.io.views_json import ViewsFile, views_to_json
         from aacvp_cli.pipeline import views as plan_views
-        from aacvp_cli.scene.registration import error_limit, reprojection_errors
 
         result = plan_views(project, images, out, num_src, depth_range,
-                            refs=None if ref is None else [ref])
-        scene, entries = result.scene, result.entries
+                            refs=None if ref is None else [ref], sparse_errors=not json_out)
+        entries = result.entries
         chosen = entries if result.shown is None else [entries[i] for i in result.shown]
         if json_out:
             typer.echo(views_to_json(ViewsFile(references=chosen)), nl=False)
             return
-        errors = reprojection_errors(scene)
-        limit = error_limit(errors)
-        by_name = {view.name: float(e) for view, e in zip(scene.views, errors, strict=True)}
         for entry in chosen:
-            stdout_console.print(_header(entry, by_name.get(entry.name, float("nan")), limit),
-                                 highlight=False)
+            error = result.errors.get(entry.name, float("nan"))
+            stdout_console.print(_header(entry, error, result.error_limit), highlight=False)
             stdout_console.print(_table(entry))
             stdout_console.print()
