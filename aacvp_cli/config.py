@@ -161,6 +161,32 @@ class MeshConfig:
 
 
 @dataclass(frozen=True)
+class SynthConfig:
+    """Procedural scenes with exact depth, written as COLMAP projects (``aacvp synth``).
+
+    scenes: how many (``OUT/scene_0000``, ...); views: views per scene; size: ``(W, H)``;
+    seed: the first scene's (+1 each); supersample: colour rays per pixel side (1-4,
+    anti-aliasing); image_format: ``png`` or ``jpg`` (quality 95); depth_format: ``pfm``
+    (float32) or ``png16`` (16-bit PNG + scale); family: ``clutter`` (a room full of objects,
+    wide lenses) or ``object`` (one object on black, long lenses on a ring); jobs: worker
+    processes (not part of the scenes).
+    """
+
+    scenes: int = 1
+    views: int = 8
+    size: tuple[int, int] = (160, 128)
+    seed: int = 0
+    supersample: int = 2
+    image_format: str = "png"
+    depth_format: str = "pfm"
+    family: str = "clutter"
+    jobs: int = 1
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
 class InferenceConfig:
     """How depth maps of a project are computed (``aacvp depth`` / ``aacvp reconstruct``).
 

@@ -69,9 +69,10 @@ def make_progress(transient: bool = False) -> Progress:
 
 
 @contextmanager
-def image_progress(label: str, total: int | None = None) -> Iterator[Callable[[str], None]]:
-    """A transient progress bar ``label``; yields the ``on_image(name)`` callback that advances
-    it by one and shows the image's name."""
-    with make_progress(transient=True) as progress:
+def image_progress(label: str, total: int | None = None,
+                   transient: bool = True) -> Iterator[Callable[[str], None]]:
+    """A progress bar ``label`` (gone when it ends unless ``transient`` is False); yields the
+    ``on_image(name)`` callback that advances it by one and shows the image's name."""
+    with make_progress(transient=transient) as progress:
         task = progress.add_task(label, total=total, status="")
         yield lambda name: progress.update(task, advance=1, status=name)
