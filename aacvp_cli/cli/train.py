@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -29,10 +31,10 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 @handle_errors
 def train_command(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder (checkpoints, log).")] = Path(
-        "runs/train"),
-    cache: Annotated[Path, typer.Option("--cache", help="Synthetic scene cache folder.")] = Path(
-        "cache/synthetic"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder (checkpoints, log).")
+                   ] = TRAIN.out_dir,
+    cache: Annotated[Path, typer.Option("--cache", help="Synthetic scene cache folder.")
+                     ] = TRAIN.cache_dir,
     iterations: Annotated[int, typer.Option("--iterations", min=1)] = TRAIN.iterations,
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = TRAIN.batch_size,
     lr: Annotated[float, typer.Option("--lr", min=0.0)] = TRAIN.lr,
@@ -66,7 +68,7 @@ def train_command(
     real_share: Annotated[float, typer.Option(
         "--real-share", min=0.0, max=1.0,
         help="Share of batches drawn from the sparse --project projects.")] = 0.25,
-    photometric: PhotometricOpt = 0.0,
+    photometric: PhotometricOpt = TRAIN.photometric,
     gt_depth: Annotated[Path | None, typer.Option(
         "--gt-depth", help="Ground-truth depth folder of a single --project (PFM or 16-bit "
         "PNG); it is then sampled like a synthetic scene.")] = None,
@@ -77,30 +79,25 @@ def train_command(
     loss_units: Annotated[str, typer.Option(
         "--loss-units", help="Depth error unit of the loss: planes (each level's own plane "
         "spacing), relative (percent of depth) or range (the old linear coarse spacing).")
-    ] = "planes",
+    ] = TRAIN.loss_units,
     coarse_spacing: Annotated[str, typer.Option(
         "--coarse-spacing", help="Coarse planes uniform in inverse depth or in depth "
-        "(recorded in the checkpoint, used again at inference).")] = "inverse",
+        "(recorded in the checkpoint, used again at inference).")
+    ] = TRAIN.network.coarse_spacing,
     level_norms: Annotated[bool, typer.Option(
         "--level-norms/--shared-norms", help="Separate BatchNorm statistics for the coarse "
-        "sweep and the residual levels.")] = True,
+        "sweep and the residual levels.")] = TRAIN.network.level_norms,
     keep_checkpoints: Annotated[bool, typer.Option(
-        "--keep-checkpoints", help="Keep every validated checkpoint (iter_NNNNNN.pt).")] = False,
+        "--keep-checkpoints", help="Keep every validated checkpoint (iter_NNNNNN.pt).")
+    ] = TRAIN.keep_checkpoints,
     device: DeviceOpt = "auto",
     threads: ThreadsOpt = None,
 ) -> None:
     """Train on procedural scenes with exact depth; checkpoints go to OUT (last.pt, best.pt)."""
-    import torch
-
-    from aacvp_cli.training.curve import plot_curve
-    from aacvp_cli.training.train import TrainConfig, train
+    from aacvp_cli.training.run import RealData, run_training
 
     if precision not in ("auto", "bf16", "fp32"):
         raise InputError(f"--precision must be auto, bf16 or fp32, not {precision!r}.")
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if threads:
-        torch.set_num_threads(threads)
     cfg = TrainConfig(
         out_dir=out, cache_dir=cache, iterations=iterations, batch_size=batch_size, lr=lr,
         levels=levels, num_views=views, size=_parse_size(size), precision=precision,
@@ -112,9 +109,15 @@ def train_command(
         photometric=photometric,
         network=_network(coarse_spacing, level_norms),
     )
-    if init is not None and not init.is_file():
-        raise InputError(f"--init {init} is not a file.")
-    _add_real_data(cache, _parse_size(size), project, gt_depth, gt_scale, mvsnet)
+    data = RealData(tuple(project or ()), gt_depth, gt_scale, mvsnet)
+    result = run_training(cfg, data, resume, threads, progress=lambda stage: _bar(iterations),
+                          status=console.status, on_note=console.print)
+    console.print(f"best checkpoint: {result.best}\nloss curve: {result.curve}")
+
+
+@contextmanager
+def _bar(iterations: int) -> Iterator:
+    """The training bar: iterations done, loss, s/it, learning rate and the last validation."""
     with make_progress() as progress:
         task = progress.add_task("training", total=iterations, status="")
 
@@ -124,9 +127,7 @@ def train_command(
                 status += f"  val AbsRel {info['val']['abs_rel']:.4f}"
             progress.update(task, completed=info["iteration"], status=status)
 
-        best = train(cfg, resume=resume, on_step=on_step)
-    curve = plot_curve(out / "train_log.csv", out / "loss_curve.png")
-    console.print(f"best checkpoint: {best}\nloss curve: {curve}")
+        yield on_step
 
 
 def _network(coarse_spacing: str, level_norms: bool):
@@ -136,36 +137,6 @@ def _network(coarse_spacing: str, level_norms: bool):
         return NetworkConfig(coarse_spacing=coarse_spacing, level_norms=level_norms)
     except ValueError as exc:
         raise InputError(f"--coarse-spacing: {exc}.") from None
-
-
-def _add_real_data(cache: Path, size, projects, gt_depth, gt_scale, mvsnet) -> None:
-    """Convert --project / --mvsnet data into the training cache (once)."""
-    from aacvp_cli.data.project_arrays import colmap_project_to_cache, mvsnet_scan_to_cache
-    from aacvp_cli.data.sparse_projects import sparse_project_to_cache
-    from aacvp_cli.training.train import real_cache
-
-    projects = list(projects or [])
-    if gt_depth is not None:
-        if len(projects) != 1:
-            raise InputError("--gt-depth goes with exactly one --project.")
-        path = colmap_project_to_cache(projects[0], gt_depth, cache, size, gt_scale)
-        console.print(f"training also on {projects[0]} ({path.name})")
-        projects = []
-    for project in projects:
-        with console.status(f"reading the sparse points of {project}"):
-            path = sparse_project_to_cache(project, real_cache(cache), size)
-        console.print(f"training also on {project}, supervised by its sparse points "
-                      f"({path.name})")
-    if mvsnet is not None:
-        if not mvsnet.is_dir():
-            raise InputError(f"--mvsnet {mvsnet} is not a folder.")
-        scans = [mvsnet] if (mvsnet / "pair.txt").is_file() else sorted(
-            p for p in mvsnet.iterdir() if (p / "pair.txt").is_file())
-        if not scans:
-            raise InputError(f"{mvsnet} holds no scan with a pair.txt (MVSNet layout).")
-        for scan in scans:
-            mvsnet_scan_to_cache(scan, cache, size)
-        console.print(f"training also on {len(scans)} MVSNet-layout scans from {mvsnet}")
 
 
 def register(app: typer.Typer) -> None:
