@@ -13,6 +13,7 @@ import typer
 
 from aacvp_cli.cli.errors import EXIT_FAILURE, handle_errors
 from aacvp_cli.cli.options import (
+    RAY,
     CpusPerWorkerOpt,
     DepthRangeOpt,
     DeviceOpt,
@@ -160,8 +161,8 @@ def reconstruct_command(
     ray: RayOpt = False,
     ray_address: RayAddressOpt = None,
     workers: WorkersOpt = None,
-    cpus_per_worker: CpusPerWorkerOpt = 1.0,
-    gpus_per_worker: GpusPerWorkerOpt = 0.0,
+    cpus_per_worker: CpusPerWorkerOpt = RAY.cpus_per_worker,
+    gpus_per_worker: GpusPerWorkerOpt = RAY.gpus_per_worker,
 ) -> None:
     """Depth maps of every registered image (or --refs), then the fused cloud (scene.ply).
 

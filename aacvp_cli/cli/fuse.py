@@ -15,6 +15,7 @@ from rich.markup import escape
 from aacvp_cli.cli.console import console, state
 from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import (
+    RAY,
     CpusPerWorkerOpt,
     DeviceOpt,
     ImagesOpt,
@@ -108,7 +109,7 @@ def fuse_command(
     ray: RayOpt = False,
     ray_address: RayAddressOpt = None,
     workers: WorkersOpt = None,
-    cpus_per_worker: CpusPerWorkerOpt = 1.0,
+    cpus_per_worker: CpusPerWorkerOpt = RAY.cpus_per_worker,
 ) -> None:
     """Fuse the depth maps in RUN/depth/ into one coloured point cloud (PLY, as COLMAP's).
 

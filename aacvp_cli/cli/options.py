@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from aacvp_cli.distributed.ray_depth import RayOptions
+
 ProjectArg = Annotated[
     Path,
     typer.Argument(
@@ -107,6 +109,8 @@ def renamed(new: Path | None, old: Path | None, new_name: str, old_name: str) ->
     return old
 
 
+#: The defaults of the Ray options (the CLI never restates them).
+RAY = RayOptions()
 RayOpt = Annotated[bool, typer.Option(
     "--ray", help="Run on Ray workers (a local Ray, or --ray-address); needs "
     "pip install 'aacvp[ray]'.")]
@@ -128,7 +132,7 @@ def ray_options(ray: bool, address: str | None, workers: int | None, cpus: float
     is installed first, so a missing extra is one line."""
     if not ray and address is None:
         return None
-    from aacvp_cli.distributed.ray_depth import RayOptions, require_ray
+    from aacvp_cli.distributed.ray_depth import require_ray
 
     require_ray()
     return RayOptions(address, workers, cpus, gpus)
