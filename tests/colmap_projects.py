@@ -58,6 +58,22 @@ def make_project(root: Path, layout: str = "sparse0", text: bool = False,
     return model if layout == "model" else root
 
 
+def make_split_project(root: Path, sizes: tuple[int, ...] = (2, 5), text: bool = False,
+                       num_points: int = 100) -> Path:
+    """A project whose ``sparse/<i>`` holds the first ``sizes[i]`` images of one synthetic
+    scene (as when COLMAP's mapper splits a photo collection), with every image in
+    ``images/``; returns ``root``."""
+    write_images(synthesize(num_views=max(sizes), num_points=num_points), root / "images")
+    for index, size in enumerate(sizes):
+        rec = synthesize(num_views=max(sizes), num_points=num_points)
+        for frame_id in sorted(rec.reg_frame_ids())[size:]:
+            rec.deregister_frame(frame_id)
+        model = root / "sparse" / str(index)
+        model.mkdir(parents=True)
+        (rec.write_text if text else rec.write)(str(model))
+    return root
+
+
 def shared_project(name: str) -> Path:
     """A project of ``../shared/data``; skips the test when the folder is absent."""
     path = SHARED_DATA / name

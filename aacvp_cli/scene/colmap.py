@@ -2,9 +2,12 @@
 
 Accepted layouts (first match wins): a model folder given directly, ``PROJECT/sparse/0``,
 ``PROJECT/sparse``, ``PROJECT/sparse/<n>``, COLMAP's dense workspace ``PROJECT/dense/sparse``
-or ``PROJECT/dense/<n>/sparse``; binary or text models. Images come from the ``images/`` folder
-beside the ``sparse/`` folder, or ``--images``. Only registered images (with a pose) are used.
-Cameras other than PINHOLE / SIMPLE_PINHOLE are undistorted once into ``<out>/undistorted/``.
+or ``PROJECT/dense/<n>/sparse``; binary or text models. When ``PROJECT/sparse`` holds several
+numbered models (the mapper split the photos), the one with the most registered images is
+used, or ``sparse/<model>`` when asked for (:func:`choose_model`). Images come from the
+``images/`` folder beside the ``sparse/`` folder, or ``--images``. Only registered images (with
+a pose) are used. Cameras other than PINHOLE / SIMPLE_PINHOLE are undistorted once into
+``<out>/undistorted/``.
 
 Convention: COLMAP pixels (origin at the image corner, pixel centres at ``u + 0.5``).
 """
@@ -75,16 +78,98 @@ def _image_root(model_dir: Path) -> Path:
     return model_dir.parent
 
 
-def resolve_project(project: Path, images: Path | None = None) -> ProjectPaths:
-    """Find the model and image folders of a project path; ``InputError`` when there are none."""
-    project = Path(project).expanduser()
+def _check_folder(project: Path) -> None:
     if not project.exists():
         raise InputError(f"The project path {project} does not exist.")
     if not project.is_dir():
         raise InputError(f"The project path {project} is not a folder.")
+
+
+def sparse_models(project: Path) -> list[Path]:
+    """The numbered model folders of ``project/sparse`` (``sparse/0``, ``sparse/1``...), by
+    number."""
+    return [p for p in _numbered(Path(project) / "sparse") if is_model_dir(p)]
+
+
+def _header_count(model_dir: Path) -> int | None:
+    """The image count the images file of a model states (None: it states none).
+
+    COLMAP writes only registered images (those with a pose) into a model, so this is the
+    number of registered images: ``images.bin`` starts with it, ``images.txt`` has it in its
+    ``# Number of images: N`` comment. Binary files are what COLMAP reads first.
+    """
+    if all((model_dir / f"{stem}.bin").is_file() for stem in MODEL_STEMS):
+        with (model_dir / "images.bin").open("rb") as binary:
+            header = binary.read(8)
+        return int.from_bytes(header, "little") if len(header) == 8 else None
+    with (model_dir / "images.txt").open(encoding="utf-8", errors="replace") as text:
+        for line in text:
+            if not line.startswith("#"):
+                return None
+            label, _, rest = line[1:].partition(":")
+            if label.strip().lower() == "number of images":
+                count = rest.split(",")[0].strip()
+                return int(count) if count.isdigit() else None
+    return None
+
+
+def registered_count(model_dir: Path) -> int:
+    """How many registered images (with a pose) a model folder holds: read from the header of
+    its images file, or from the whole model when the file states no count."""
+    count = _header_count(Path(model_dir))
+    return count if count is not None else len(registered_images(read_reconstruction(model_dir)))
+
+
+def choose_model(project: Path, model: int | None = None) -> Path:
+    """The path to open for ``project``: ``project/sparse/<model>`` when ``model`` is given
+    (``InputError`` naming the models there when it is not a model folder); else, when
+    ``project/sparse`` holds several numbered models, the one with the most registered images
+    (ties: the lowest number), said in one log line; else ``project`` itself.
+
+    A model folder ``PROJECT/sparse/<n>`` opens with the root and images of ``PROJECT``, so the
+    path returned can stand for ``project`` in every step (and is chosen only once).
+    """
+    project = Path(project).expanduser()
+    if model is None:
+        if not project.is_dir() or is_model_dir(project):
+            return project
+        models = sparse_models(project)
+        if len(models) < 2:
+            return project
+        counts = [registered_count(m) for m in models]
+        best = max(range(len(models)), key=lambda i: (counts[i], -i))
+        others = ", ".join(f"sparse/{m.name}: {c}"
+                           for i, (m, c) in enumerate(zip(models, counts, strict=True))
+                           if i != best)
+        log.warning("sparse/ holds %d models; using sparse/%s, which has the most registered "
+                    "images (%d; %s). Pass --model N to choose another.", len(models),
+                    models[best].name, counts[best], others)
+        return models[best]
+    _check_folder(project)
     if is_model_dir(project):
-        model_dir = project
-        root = _image_root(project)
+        raise InputError(f"--model {model} picks a model of PROJECT/sparse/, but {project} is a "
+                         "model folder itself; pass its project folder or leave out --model.")
+    target = project / "sparse" / str(model)
+    if is_model_dir(target):
+        return target
+    models = sparse_models(project)
+    have = (f"its models are {', '.join(f'sparse/{m.name}' for m in models)}" if models
+            else "it has no numbered model folder in sparse/")
+    raise InputError(f"--model {model}: {target} is not a COLMAP model folder; {have}.")
+
+
+def resolve_project(project: Path, images: Path | None = None,
+                    model: int | None = None) -> ProjectPaths:
+    """Find the model and image folders of a project path; ``InputError`` when there are none.
+
+    ``model``: use ``sparse/<model>`` (default: see :func:`choose_model`).
+    """
+    project = Path(project).expanduser()
+    _check_folder(project)
+    chosen = choose_model(project, model)
+    if is_model_dir(chosen):
+        model_dir = chosen
+        root = _image_root(chosen)
     else:
         found = [c for c in _model_candidates(project) if is_model_dir(c)]
         if not found:
@@ -188,17 +273,19 @@ def load_scene(
     images: Path | None = None,
     out_dir: Path | None = None,
     check_images: bool = True,
+    model: int | None = None,
 ) -> Scene:
     """Load a COLMAP project (any layout of the module docstring) as a pinhole ``Scene``.
 
     Non-pinhole cameras are undistorted with pycolmap into ``<out_dir>/undistorted/`` (default
     ``<project>/aacvp/undistorted``) on the first run and reused afterwards. With
     ``check_images`` every image file must exist and match its camera's size (header read only).
-    Raises ``InputError`` (one sentence) for every problem a user can fix.
+    Raises ``InputError`` (one sentence) for every problem a user can fix. ``model``: use
+    ``sparse/<model>`` (default: see :func:`choose_model`).
 
     Convention: COLMAP pixels; ``View.K`` is for the full-resolution (undistorted) image.
     """
-    paths = resolve_project(project, images)
+    paths = resolve_project(project, images, model)
     rec = read_reconstruction(paths.model_dir)
     regs = registered_images(rec)
     if not regs:

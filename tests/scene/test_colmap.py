@@ -11,8 +11,9 @@ import pytest
 
 from aacvp_cli.errors import InputError
 from aacvp_cli.geometry.camera import project, transform, unproject
-from aacvp_cli.scene.colmap import load_scene, resolve_project
-from tests.colmap_projects import make_project, shared_project, synthesize
+from aacvp_cli.scene import colmap
+from aacvp_cli.scene.colmap import load_scene, registered_count, resolve_project
+from tests.colmap_projects import make_project, make_split_project, shared_project, synthesize
 
 
 @pytest.mark.parametrize("layout", ["sparse0", "sparse", "dense", "model"])
@@ -92,6 +93,89 @@ def test_missing_path_and_no_model(tmp_path):
     (tmp_path / "empty" / "images").mkdir(parents=True)
     with pytest.raises(InputError, match="No COLMAP model found"):
         resolve_project(tmp_path / "empty")
+
+
+def _model_lines(caplog) -> list[str]:
+    return [r.getMessage() for r in caplog.records if "models; using" in r.getMessage()]
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_several_models_take_the_one_with_most_registered_images(tmp_path, caplog, text):
+    make_split_project(tmp_path, sizes=(2, 5, 3), text=text)
+    with caplog.at_level(logging.INFO, logger="aacvp_cli"):
+        paths = resolve_project(tmp_path)
+    assert paths.model_dir == tmp_path / "sparse" / "1"
+    assert paths.root == tmp_path and paths.image_dir == tmp_path / "images"
+    assert _model_lines(caplog) == [
+        "sparse/ holds 3 models; using sparse/1, which has the most registered images (5; "
+        "sparse/0: 2, sparse/2: 3). Pass --model N to choose another."]
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="aacvp_cli"):
+        scene = load_scene(tmp_path, out_dir=tmp_path / "out")
+    assert len(scene.views) == 5 and scene.model_dir == (tmp_path / "sparse" / "1").resolve()
+    assert len(_model_lines(caplog)) == 1
+
+
+def test_model_option_picks_sparse_n(tmp_path, caplog):
+    make_split_project(tmp_path, sizes=(2, 5))
+    with caplog.at_level(logging.INFO, logger="aacvp_cli"):
+        paths = resolve_project(tmp_path, model=0)
+        scene = load_scene(tmp_path, out_dir=tmp_path / "out", model=0)
+    assert paths.model_dir == tmp_path / "sparse" / "0" and paths.root == tmp_path
+    assert len(scene.views) == 2 and not _model_lines(caplog)
+
+
+def test_model_option_missing_or_not_a_model_names_the_models(tmp_path):
+    make_split_project(tmp_path, sizes=(2, 5))
+    (tmp_path / "sparse" / "7").mkdir()
+    for model in (5, 7):
+        with pytest.raises(InputError) as err:
+            resolve_project(tmp_path, model=model)
+        assert str(err.value) == (f"--model {model}: {tmp_path / 'sparse' / str(model)} is not a "
+                                  "COLMAP model folder; its models are sparse/0, sparse/1.")
+    with pytest.raises(InputError, match="is a model folder itself"):
+        resolve_project(tmp_path / "sparse" / "1", model=0)
+    make_project(tmp_path / "flat", layout="sparse", rec=synthesize(num_views=2, num_points=10))
+    with pytest.raises(InputError, match="has no numbered model folder in sparse/"):
+        resolve_project(tmp_path / "flat", model=0)
+
+
+def test_ties_take_the_lowest_number(tmp_path, caplog):
+    make_split_project(tmp_path, sizes=(2, 3, 3))
+    with caplog.at_level(logging.INFO, logger="aacvp_cli"):
+        assert resolve_project(tmp_path).model_dir == tmp_path / "sparse" / "1"
+    assert "using sparse/1, which has the most registered images (3; sparse/0: 2, sparse/2: 3)" \
+        in _model_lines(caplog)[0]
+
+
+@pytest.mark.parametrize("layout", ["sparse0", "sparse", "model"])
+def test_single_model_projects_read_no_model_file_and_say_nothing(tmp_path, caplog, monkeypatch,
+                                                                  layout):
+    path = make_project(tmp_path / layout, layout=layout,
+                        rec=synthesize(num_views=3, num_points=20))
+    (tmp_path / layout / "sparse" / "3").mkdir()  # an empty numbered folder is not a model
+    counted = []
+    monkeypatch.setattr(colmap, "registered_count", lambda m: counted.append(m) or 0)
+    with caplog.at_level(logging.DEBUG, logger="aacvp_cli"):
+        paths = resolve_project(path)
+    expected = tmp_path / layout / "sparse" / ("" if layout == "sparse" else "0")
+    assert paths.model_dir == expected and paths.root == tmp_path / layout
+    assert not counted and not caplog.records
+
+
+def test_registered_count_matches_pycolmap(tmp_path):
+    rec = synthesize(num_views=5, num_points=30)
+    rec.deregister_frame(sorted(rec.reg_frame_ids())[2])
+    for kind, write in (("bin", rec.write), ("txt", rec.write_text)):
+        (tmp_path / kind).mkdir()
+        write(str(tmp_path / kind))
+        assert registered_count(tmp_path / kind) == 4
+        assert pycolmap.Reconstruction(str(tmp_path / kind)).num_reg_images() == 4
+    text = tmp_path / "txt" / "images.txt"  # a hand-written file without the count comment
+    text.write_text("".join(line for line in text.read_text().splitlines(keepends=True)
+                            if not line.startswith("#")))
+    assert colmap._header_count(tmp_path / "txt") is None
+    assert registered_count(tmp_path / "txt") == 4
 
 
 def test_no_registered_images(tmp_path):
