@@ -4,7 +4,9 @@ fuse, reconstruct).
 Each takes typed configs and paths and returns a typed result with the paths it wrote;
 library code never reads CLI arguments. A step that shows progress takes ``progress``: called
 as ``progress(stage)`` around each stage, it returns a context manager that yields the
-stage's callback (see :data:`StageProgress`).
+stage's callback (see :data:`StageProgress`). A step that takes a project path also takes
+``model`` (``sparse/<model>``; default: the model with the most registered images): it picks
+the model folder once (:func:`select_model`) and hands that on as the project.
 
 - :func:`views`: source views and depth ranges of every image into ``views.json``.
 - :func:`depth_maps`: per reference image depth, confidence and preview, ``views.json`` entries
@@ -94,6 +96,15 @@ def check_config(config: InferenceConfig) -> None:
         raise InputError(f"--tile must be at least 16 pixels, not {config.tile}.")
 
 
+def select_model(project: Path, model: int | None) -> Path:
+    """The project path a step hands on: ``PROJECT/sparse/<model>`` when ``model`` is given or
+    ``sparse/`` holds several models, else ``project`` (``scene.colmap.choose_model``; a model
+    folder opens with its project's root, images and run folder)."""
+    from aacvp_cli.scene.colmap import choose_model
+
+    return choose_model(project, model)
+
+
 def run_folder(project: Path, images: Path | None = None, run: Path | None = None) -> Path:
     """The run folder of a project: ``run``, default ``PROJECT/aacvp`` (neither created nor
     checked); ``InputError`` when the project is unusable."""
@@ -150,7 +161,8 @@ class ViewsResult:
 
 def views(project: Path, images: Path | None = None, out: Path | None = None,
           num_src: int | None = None, depth_range: tuple[float, float] | None = None,
-          refs: Sequence[str] | None = None, sparse_errors: bool = False) -> ViewsResult:
+          refs: Sequence[str] | None = None, sparse_errors: bool = False,
+          model: int | None = None) -> ViewsResult:
     """Source views and depth range of every registered image, written to ``views.json``.
 
     Entries a later stage added to an earlier ``views.json`` (the processed grid) are kept
@@ -165,6 +177,7 @@ def views(project: Path, images: Path | None = None, out: Path | None = None,
     num_src = InferenceConfig().num_src if num_src is None else num_src
     if num_src < 1:
         raise InputError(f"--num-src must be at least 1 (got {num_src}).")
+    project = select_model(project, model)
     scene, out_dir = open_project(project, images, out, check_images=True)
     shown = resolve_refs(scene, refs)
     entries = plan_references(scene, num_src=num_src, depth_range=depth_range)
@@ -326,11 +339,13 @@ def depth(
     overwrite: bool = False,
     progress: StageProgress | None = None,
     cluster=None,
+    model: int | None = None,
 ) -> DepthResult:
     """Depth maps of ``refs`` (ids or names; None: every image) of ``project`` into ``out``
     (default ``PROJECT/aacvp``): checks the weights, loads the project (an unreadable image
     fails alone), resolves ``refs`` and runs :func:`depth_maps` inside ``progress("depth")``."""
     resolve_weights(weights)
+    project = select_model(project, model)
     scene, out_dir = open_project(project, images, out)
     indices = resolve_refs(scene, refs)
     with _stage(progress, "depth") as on_progress:
@@ -341,7 +356,8 @@ def depth(
 
 def adapt(project: Path, out: Path | None = None, images: Path | None = None,
           weights: Path | None = None, config=None, threads: int | None = None,
-          resume: bool = False, progress: StageProgress | None = None):
+          resume: bool = False, progress: StageProgress | None = None,
+          model: int | None = None):
     """Fine-tune ``weights`` (default: the shipped file) on ``project``'s own images and sparse
     points into the run folder ``out`` (default ``PROJECT/aacvp``); returns the
     ``training.adapt.AdaptResult`` (``.kept``: ``.path`` holds the adapted weights).
@@ -359,6 +375,7 @@ def adapt(project: Path, out: Path | None = None, images: Path | None = None,
 
     if threads:
         torch.set_num_threads(threads)
+    project = select_model(project, model)
     out_dir = output_dir(project, images, out)
     config = config or AdaptConfig()
     config = dataclasses.replace(config, device=str(resolve_device(config.device)))
@@ -404,7 +421,7 @@ def fuse_maps(project: Path, out_dir: Path, config=None, *, images: Path | None 
 
 def fuse(project: Path, run: Path | None = None, config=None, *, images: Path | None = None,
          cloud: Path | None = None, device: str = "cpu", threads: int | None = None,
-         progress: StageProgress | None = None, cluster=None):
+         progress: StageProgress | None = None, cluster=None, model: int | None = None):
     """Fuse the depth maps of ``project``'s run folder ``run`` (default ``PROJECT/aacvp``) into
     ``cloud`` (default ``RUN/scene.ply``): the ``fuse`` command's step.
 
@@ -419,6 +436,7 @@ def fuse(project: Path, run: Path | None = None, config=None, *, images: Path | 
     from aacvp_cli.inference.engine import set_threads
     from aacvp_cli.io.atomic import ensure_writable_dir
 
+    project = select_model(project, model)
     run_dir = run_folder(project, images, run)
     layout = OutputLayout(run_dir)
     if not layout.depth_dir.is_dir():
@@ -460,6 +478,7 @@ def reconstruct(
     adapt_config=None,
     progress: StageProgress | None = None,
     on_stage: Callable[[str, Any], None] | None = None,
+    model: int | None = None,
 ) -> ReconstructResult:
     """Depth maps of every image (or of ``refs``: ids or names) of ``project``, then fusion.
 
@@ -471,6 +490,7 @@ def reconstruct(
     the depth ``RunSummary`` or the ``FusionResult``.
     """
     config = config or InferenceConfig()
+    project = select_model(project, model)
     done = on_stage or (lambda stage, result: None)
     adapted = None
     if adapt_config is not None:
@@ -534,7 +554,8 @@ class ExportResult:
 
 def export_mvsnet(project: Path, out: Path, config: MvsnetExportConfig | None = None, *,
                   images: Path | None = None, run: Path | None = None,
-                  progress: ImageProgress | None = None) -> ExportResult:
+                  progress: ImageProgress | None = None,
+                  model: int | None = None) -> ExportResult:
     """``cams/*_cam.txt``, ``images/*.jpg``, ``pair.txt`` and ``image_names.txt`` of every
     registered image of ``project`` into ``out``, as MVSNet-style tools read them (see
     ``scene.export``): the ``export mvsnet`` command's step.
@@ -548,6 +569,7 @@ def export_mvsnet(project: Path, out: Path, config: MvsnetExportConfig | None = 
     from aacvp_cli.scene.plan import plan_references
 
     config = config or MvsnetExportConfig()
+    project = select_model(project, model)
     scene, _ = open_project(project, images, run, check_images=True)
     out_dir = ensure_writable_dir(out, "--out")
     entries = plan_references(scene, num_src=config.num_src, depth_range=config.depth_range)
@@ -559,7 +581,8 @@ def export_mvsnet(project: Path, out: Path, config: MvsnetExportConfig | None = 
 
 def export_colmap(project: Path, out: Path, config: ColmapExportConfig | None = None, *,
                   images: Path | None = None, run: Path | None = None,
-                  progress: ImageProgress | None = None) -> ExportResult:
+                  progress: ImageProgress | None = None,
+                  model: int | None = None) -> ExportResult:
     """The COLMAP dense workspace (``images/``, ``sparse/``, ``stereo/``) of the depth maps in
     ``project``'s run folder ``run`` (default ``PROJECT/aacvp``) into ``out`` (see
     ``fusion.colmap_export``): the ``export colmap`` command's step.
@@ -573,6 +596,7 @@ def export_colmap(project: Path, out: Path, config: ColmapExportConfig | None = 
     from aacvp_cli.scene.colmap import load_scene
 
     config = config or ColmapExportConfig()
+    project = select_model(project, model)
     run_dir = run_folder(project, images, run)
     mask_dir = None if config.mask_dir is None else Path(config.mask_dir)
     if mask_dir is not None and not mask_dir.is_dir():

@@ -11,6 +11,7 @@ from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import (
     DeviceOpt,
     ImagesOpt,
+    ModelOpt,
     OutOpt,
     PhotometricOpt,
     ThreadsOpt,
@@ -31,6 +32,7 @@ def adapt_command(
     project: ProjectArg = Path("."),
     out: OutOpt = None,
     images: ImagesOpt = None,
+    model: ModelOpt = None,
     weights: WeightsOpt = None,
     minutes: MinutesOpt = ADAPT.minutes,
     held_out: Annotated[float, typer.Option(
@@ -56,7 +58,7 @@ def adapt_command(
     config = AdaptConfig(minutes=minutes, held_out=held_out, photometric=photometric, seed=seed,
                          device=device)
     print_adapt(adapt(project, out, images, weights, config, threads, resume,
-                      progress=StageBars(adapt_minutes=minutes)))
+                      progress=StageBars(adapt_minutes=minutes), model=model))
 
 
 def register(app: typer.Typer) -> None:

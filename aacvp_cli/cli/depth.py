@@ -22,6 +22,7 @@ from aacvp_cli.cli.options import (
     LevelsOpt,
     MaxMemoryOpt,
     MaxSizeOpt,
+    ModelOpt,
     NumSrcOpt,
     OutOpt,
     OverwriteOpt,
@@ -100,6 +101,7 @@ def depth_command(
     ref: RefsOpt = None,
     out: OutOpt = None,
     images: ImagesOpt = None,
+    model: ModelOpt = None,
     weights: WeightsOpt = None,
     preset: PresetOpt = "default",
     num_src: NumSrcOpt = None,
@@ -128,7 +130,8 @@ def depth_command(
                           max_memory=max_memory, precision=precision, device=device,
                           threads=threads, depth_range=depth_range)
     summary = depth(project, images, out, refs, config, weights, overwrite,
-                    progress=StageBars(echo_failures=len(refs) > 1, transient=True)).summary
+                    progress=StageBars(echo_failures=len(refs) > 1, transient=True),
+                    model=model).summary
     if len(refs) == 1 and summary.failed and summary.input_failures:
         raise InputError(next(iter(summary.failed.values())))
     print_summary(summary)
@@ -141,6 +144,7 @@ def reconstruct_command(
     project: ProjectArg = Path("."),
     out: OutOpt = None,
     images: ImagesOpt = None,
+    model: ModelOpt = None,
     refs: SubsetOpt = None,
     weights: WeightsOpt = None,
     preset: PresetOpt = "default",
@@ -178,6 +182,7 @@ def reconstruct_command(
                          fuse_cloud=not no_fuse, cluster=cluster,
                          adapt_config=None if adapt is None else AdaptConfig(minutes=adapt,
                                                                              device=device),
-                         progress=StageBars(adapt_minutes=adapt), on_stage=show_stage)
+                         progress=StageBars(adapt_minutes=adapt), on_stage=show_stage,
+                         model=model)
     if result.depth.failed:
         raise typer.Exit(EXIT_FAILURE)

@@ -13,7 +13,7 @@ import typer
 
 from aacvp_cli.cli.console import image_progress, stdout_console
 from aacvp_cli.cli.errors import handle_errors
-from aacvp_cli.cli.options import ImagesOpt, JsonOpt, ProjectArg, RunOpt
+from aacvp_cli.cli.options import ImagesOpt, JsonOpt, ModelOpt, ProjectArg, RunOpt
 from aacvp_cli.cli.tables import cloud_table, depth_table, fmt, print_json, sparse_table
 from aacvp_cli.errors import InputError
 
@@ -121,6 +121,7 @@ def eval_sparse(
         show_default=False)] = None,
     run: RunOpt = None,
     images: ImagesOpt = None,
+    model: ModelOpt = None,
     flag_drop: Annotated[float, typer.Option(
         "--flag-drop", help="Flag images whose within-1% share is this far below the median.")]
     = 0.2,
@@ -138,7 +139,7 @@ def eval_sparse(
     run = run if run is not None else run_arg
     with image_progress("eval sparse") as on_image:
         report = sparse_check(project, run, images=images, flag_drop=flag_drop,
-                              skip_missing=skip_missing, on_image=on_image)
+                              skip_missing=skip_missing, on_image=on_image, model=model)
     if json_out:
         print_json(report.to_dict())
         return

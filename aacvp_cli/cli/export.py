@@ -18,6 +18,7 @@ from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import (
     DepthRangeOpt,
     ImagesOpt,
+    ModelOpt,
     ProjectArg,
     RunOpt,
     WorkOpt,
@@ -43,6 +44,7 @@ def export_mvsnet_command(
     out: ExportOutOpt,
     project: ProjectArg = Path("."),
     images: ImagesOpt = None,
+    model: ModelOpt = None,
     run: RunOpt = None,
     work: WorkOpt = None,
     num_src: Annotated[int, typer.Option("--num-src", min=1, help="Sources per reference in "
@@ -61,7 +63,7 @@ def export_mvsnet_command(
     config = MvsnetExportConfig(num_src=num_src, depth_range=depth_range, num_depth=num_depth,
                                 colmap_pixels=colmap_pixels)
     export_mvsnet(project, out, config, images=images, run=run,
-                  progress=partial(image_progress, "export"))
+                  progress=partial(image_progress, "export"), model=model)
 
 
 @export_app.command("colmap")
@@ -70,6 +72,7 @@ def export_colmap_command(
     out: ExportOutOpt,
     project: ProjectArg = Path("."),
     images: ImagesOpt = None,
+    model: ModelOpt = None,
     run: RunOpt = None,
     work: WorkOpt = None,
     min_conf: Annotated[float, typer.Option("--min-conf", help="Depth with a lower confidence "
@@ -95,7 +98,7 @@ def export_colmap_command(
                                 mask_dir=None if mask_dir is None else str(mask_dir),
                                 sfm_pixels=sfm_pixels)
     export_colmap(project, out, config, images=images, run=run,
-                  progress=partial(image_progress, "export"))
+                  progress=partial(image_progress, "export"), model=model)
 
 
 def register(app: typer.Typer) -> None:

@@ -19,6 +19,7 @@ from aacvp_cli.cli.options import (
     CpusPerWorkerOpt,
     DeviceOpt,
     ImagesOpt,
+    ModelOpt,
     PlyOpt,
     ProjectArg,
     RayAddressOpt,
@@ -83,6 +84,7 @@ def fuse_command(
     ply: PlyOpt = None,
     run: RunOpt = None,
     images: ImagesOpt = None,
+    model: ModelOpt = None,
     work: WorkOpt = None,
     min_conf: MinConfOpt = FUSION.min_conf,
     min_texture: MinTextureOpt = FUSION.min_texture,
@@ -127,7 +129,8 @@ def fuse_command(
     run = renamed(run, work, "--run", "--work")
     cluster = ray_options(ray, ray_address, workers, cpus_per_worker, 0.0)
     result = fuse(project, run, config, images=images, cloud=ply, device=device,
-                  threads=threads, progress=StageBars(transient=True), cluster=cluster)
+                  threads=threads, progress=StageBars(transient=True), cluster=cluster,
+                  model=model)
     if not state.quiet:
         console.print(_summary(result), highlight=False, soft_wrap=True)
         if result.preview is not None:

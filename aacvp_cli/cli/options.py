@@ -20,6 +20,11 @@ ImagesOpt = Annotated[
     Path | None,
     typer.Option("--images", help="Folder of the images (default: PROJECT/images)."),
 ]
+ModelOpt = Annotated[
+    int | None,
+    typer.Option("--model", min=0, help="Which model of sparse/ (sparse/N); default: the one "
+                 "with the most registered images."),
+]
 #: The run folder, one name in every command (``--out`` stays an alias where it always named
 #: the folder: views, depth, reconstruct, adapt).
 OutOpt = Annotated[

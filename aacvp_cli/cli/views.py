@@ -13,6 +13,7 @@ from aacvp_cli.cli.options import (
     DepthRangeOpt,
     ImagesOpt,
     JsonOpt,
+    ModelOpt,
     NumSrcOpt,
     OutOpt,
     ProjectArg,
@@ -62,6 +63,7 @@ def register(app: typer.Typer) -> None:
         ref: RefOpt = None,
         json_out: JsonOpt = False,
         images: ImagesOpt = None,
+        model: ModelOpt = None,
         out: OutOpt = None,
         num_src: NumSrcOpt = None,
         depth_range: DepthRangeOpt = None,
@@ -71,7 +73,8 @@ def register(app: typer.Typer) -> None:
         from aacvp_cli.pipeline import views as plan_views
 
         result = plan_views(project, images, out, num_src, depth_range,
-                            refs=None if ref is None else [ref], sparse_errors=not json_out)
+                            refs=None if ref is None else [ref], sparse_errors=not json_out,
+                            model=model)
         entries = result.entries
         chosen = entries if result.shown is None else [entries[i] for i in result.shown]
         if json_out:

@@ -176,19 +176,23 @@ def _run_entries(run: Path) -> dict:
 
 def sparse_check(project: Path, run: Path | None = None, images: Path | None = None,
                  flag_drop: float = FLAG_DROP, skip_missing: bool = False,
-                 on_image=None) -> SparseReport:
+                 on_image=None, model: int | None = None) -> SparseReport:
     """Check every registered image's depth map in ``run`` (default ``PROJECT/aacvp``).
 
     ``skip_missing``: leave images without a depth map out (a run over a subset of images)
-    instead of counting their observations as misses.
+    instead of counting their observations as misses. ``model``: the model ``sparse/<model>``
+    (default: see ``scene.colmap.choose_model``).
     """
-    from aacvp_cli.scene.colmap import load_scene
+    from aacvp_cli.io.layout import default_output_dir
+    from aacvp_cli.scene.colmap import choose_model, load_scene, resolve_project
 
-    run = Path(run) if run is not None else Path(project) / "aacvp"
+    project = choose_model(Path(project), model)
+    run = (Path(run) if run is not None
+           else default_output_dir(resolve_project(project, images).root))
     if not run.is_dir():
         raise InputError(f"No run folder at {run}; run `aacvp reconstruct` first or pass RUN.")
     maps = collect_maps(run)
-    scene = load_scene(Path(project), images=images, out_dir=run, check_images=False)
+    scene = load_scene(project, images=images, out_dir=run, check_images=False)
     if len(scene.points) == 0:
         raise InputError(f"The model of {project} has no sparse points to check against.")
     if not any(view.name in maps for view in scene.views):
