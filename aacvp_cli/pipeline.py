@@ -10,7 +10,7 @@ the model folder once (:func:`select_model`) and hands that on as the project.
 
 - :func:`views`: source views and depth ranges of every image into ``views.json``.
 - :func:`depth_maps`: per reference image depth, confidence and preview, ``views.json`` entries
-  (with ``extra["processed"]``: the image grid and ``K`` the depth maps are in) and
+  (with its processed entry: the image grid and ``K`` the depth maps are in) and
   ``run.json``; resumable (see ``inference/outputs.py``). Takes a loaded scene.
 - :func:`depth`: :func:`depth_maps` from a project path (the ``depth`` command's step).
 - :func:`adapt`: per-project fine-tuning of the network (``training.adapt``).

@@ -8,7 +8,8 @@ of points around the object). For the photometric part of the consistency test
 (:mod:`aacvp_cli.fusion.engine`) a view also carries its grey image, smoothed over 3 x 3 pixels.
 
 The depth stage writes ``depth/<name>.pfm`` and ``confidence/<name>.pfm`` in the *processed*
-grid recorded in ``views.json`` (``extra["processed"] = {"width", "height", "K", "scale"}``);
+grid recorded in ``views.json`` (its processed entry: width, height, ``K``, scale, read
+through ``io.views_json``);
 without that entry (or without a ``views.json``) a depth map is at the full image size with the
 image's own ``K``. :class:`ViewCache` keeps the few most recently used views in memory.
 
@@ -29,7 +30,7 @@ import torch
 from aacvp_cli.errors import InputError
 from aacvp_cli.geometry.consistency import pad_depth
 from aacvp_cli.io.images import read_image_rgb
-from aacvp_cli.io.layout import OutputLayout
+from aacvp_cli.io.layout import VIEWS_JSON, OutputLayout
 from aacvp_cli.io.pfm import read_pfm
 from aacvp_cli.io.run_json import RunRecord
 from aacvp_cli.io.views_json import ViewsFile
@@ -53,7 +54,7 @@ class ViewInput:
     confidence_path: Path
     image_path: Path
     image_size: tuple[int, int]  # (width, height) of the image file
-    grid_source: str = "views.json"  # where the grid size comes from (for error messages)
+    grid_source: str = VIEWS_JSON  # where the grid size comes from (for error messages)
 
 
 def _grid(entry, view) -> tuple[np.ndarray, int, int, str]:
@@ -65,7 +66,7 @@ def _grid(entry, view) -> tuple[np.ndarray, int, int, str]:
             f"views.json has a {exc} for {view.name}; rerun `aacvp depth` for it.") from None
     if grid is None:
         return view.K, view.width, view.height, "its camera (views.json has no processed grid)"
-    return grid.K, grid.width, grid.height, "views.json"
+    return grid.K, grid.width, grid.height, VIEWS_JSON
 
 
 def resolve_refs(scene: Scene, refs: list[str] | None) -> list[int]:

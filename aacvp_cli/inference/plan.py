@@ -2,8 +2,8 @@
 
 Unlike ``scene.plan.plan_references`` a reference whose plan fails (no source view, no depth
 range) does not stop the others: it is returned as a failure with its one-sentence reason.
-The processed size and ``K`` go to ``extra["processed"]`` of the ``views.json`` entry (the
-fusion stage reads them to interpret the depth maps).
+The processed size and ``K`` go to the processed entry (``io.views_json.PROCESSED_KEY``) of
+the image's ``views.json`` entry (the fusion stage reads them to interpret the depth maps).
 """
 
 from __future__ import annotations

@@ -9,6 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+#: File names of the run folder's two records (their formats: io/run_json.py, io/views_json.py).
+RUN_JSON = "run.json"
+VIEWS_JSON = "views.json"
+
 
 @dataclass(frozen=True)
 class OutputLayout:
@@ -18,11 +22,11 @@ class OutputLayout:
 
     @property
     def run_json(self) -> Path:
-        return self.root / "run.json"
+        return self.root / RUN_JSON
 
     @property
     def views_json(self) -> Path:
-        return self.root / "views.json"
+        return self.root / VIEWS_JSON
 
     @property
     def undistorted_dir(self) -> Path:

@@ -181,7 +181,7 @@ def keep_extra(entries: list[ReferenceEntry], previous: ViewsFile | None) -> Non
     """Copy into ``entries`` the ``extra`` data of the same images in ``previous`` (in place).
 
     Used when ``views.json`` is rewritten with fresh sources and ranges, so that what later
-    stages added survives. ``extra["processed"]`` is kept only while it is still valid: the
+    stages added survives. ``extra[PROCESSED_KEY]`` is kept only while it is still valid: the
     image's full size and ``K`` are those it was derived from; otherwise it is dropped and the
     depth stage computes it again. Keys already in a fresh entry's ``extra`` win.
     """
