@@ -132,12 +132,20 @@ def prepare_project(project: Path, work: Path, cfg: AdaptConfig,
 
     scene = load_scene(project, images=images, out_dir=work, check_images=False)
     held = held_out_split(len(scene.points), cfg.held_out, cfg.seed)
-    if held.sum() < MIN_HELD_OUT or len(scene.views) < cfg.views:
+    if len(scene.views) < cfg.views:
+        raise InputError(f"{project} has {len(scene.views)} registered images; adapt needs at "
+                         f"least {cfg.views}.")
+    if held.sum() < MIN_HELD_OUT:
+        # the share that would hold out about 10 % more than the minimum, when one exists
+        share = 1.1 * MIN_HELD_OUT / max(len(scene.points), 1)
+        hint = (f"pass a larger --held-out (about {share:.2f}) or use a larger project"
+                if share < 0.5 else "adapt needs a larger project")
         raise InputError(
             f"{project} has {len(scene.points)} sparse points in {len(scene.views)} images: "
-            f"too few to hold out {MIN_HELD_OUT} points for validation; adapt needs a larger "
-            f"project (or a larger --held-out).")
-    arrays = sparse_project_arrays(project, work, cfg.size, images=images, held_out=held)
+            f"--held-out {cfg.held_out:g} sets aside {int(held.sum())}, too few to hold out "
+            f"{MIN_HELD_OUT} points for validation; {hint}.")
+    arrays = sparse_project_arrays(project, work, cfg.size, images=images, held_out=held,
+                                   run_dir=work)
     refs = _validation_refs(arrays)
     if not refs:
         raise InputError(f"{project}: no image sees enough held-out points to validate.")

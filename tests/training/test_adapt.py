@@ -58,7 +58,8 @@ def test_a_better_held_out_score_keeps_the_best_state(project, weights, tmp_path
 def test_too_few_points_to_hold_out_is_an_input_error(project, weights, tmp_path):
     result = run("adapt", str(project), "--weights", str(weights), "--minutes", "0.01",
                  "--held-out", "0.05", "--out", str(tmp_path / "run"))
-    assert_input_error(result, "too few to hold out")
+    assert_input_error(result, "too few to hold out", "--held-out 0.05 sets aside",
+                       "larger --held-out (about")
 
 
 def test_an_interrupted_adaptation_resumes_where_it_stopped(project, weights, tmp_path):
