@@ -7,6 +7,7 @@ from __future__ import annotations
 import torch
 
 from aacvp_cli.geometry.warping import warp_features
+from aacvp_cli.network import cpu_kernels
 
 
 def group_correlation(
@@ -43,7 +44,12 @@ def build_cost_volume(
     ``variance``: (B, C, D, H, W) variance over the reference and the sources that see it.
 
     Convention: pixel-centre; ``offset`` is the tile's top-left pixel in the reference image.
+    Without autograd on the CPU, ``gwc`` goes through the fused kernel of ``cpu_kernels``
+    where it is built (same values up to float rounding, ``channels_last_3d`` memory).
     """
+    if mode == "gwc" and cpu_kernels.gwc_applicable(ref_features, src_features, groups):
+        return cpu_kernels.gwc_volume(ref_features, src_features, K_ref, K_src, src_from_ref,
+                                      depth, groups, offset)
     total, count, square = None, None, None
     inplace = not torch.is_grad_enabled()  # accumulate in place: no autograd to keep inputs for
     for feat, k_src, pose in zip(src_features, K_src, src_from_ref, strict=True):

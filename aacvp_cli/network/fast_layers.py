@@ -4,14 +4,18 @@
 the state dict keeps its keys). Each falls back to its parent's ``forward`` whenever autograd
 is on, so nothing here can change training.
 
-- ``FastLocalSelfAttention``: the parent's arithmetic in the same order (bitwise equal in
-  float32 NCHW), with preallocated buffers, in-place products and one border mask instead of
-  nine, about 2-3x faster on the CPU.
+- ``FastLocalSelfAttention``: on the CPU the one-pass kernel of ``cpu_kernels`` (float32
+  arithmetic, the three projections as one convolution); elsewhere, or where the kernels are
+  not built, the parent's arithmetic in the same order (bitwise equal in float32 NCHW), with
+  preallocated buffers, in-place products and one border mask instead of nine.
 - ``FastCostRegularizer``: the same U-Net with in-place skip additions (less peak memory).
-- ``FusedConvReLU3d`` / ``FusedDeconvReLU3d`` / ``OneDnnConv3d``: float32 on the CPU only.
-  PyTorch's heuristic sends 3D convolutions with few channels or a small volume (4 -> 16,
-  32 -> 32 at D = 4, every transposed one) to a slow im2col kernel (5-15 GFLOP/s on this
-  machine); these call oneDNN directly, with bias and ReLU fused (BatchNorm must be folded).
+- ``FusedConvReLU3d`` / ``FusedDeconvReLU3d`` / ``OneDnnConv3d``: CPU only, float32 or the
+  autocast dtype (bfloat16; the weights cast once). PyTorch's heuristic sends 3D
+  convolutions with few channels or a small volume (4 -> 16, 32 -> 32 at D = 4, every
+  transposed one) to a slow im2col kernel (5-15 GFLOP/s on this machine); these call oneDNN
+  directly, with bias and ReLU fused (BatchNorm must be folded).
+- ``FusedConvLeakyReLU2d``: the feature extractor's 3x3 convolutions with their LeakyReLU
+  fused into the same oneDNN call (CPU only; one pass over the 64-channel maps fewer).
 """
 
 from __future__ import annotations
@@ -20,7 +24,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from aacvp_cli.network import cpu_kernels
 from aacvp_cli.network.attention import LocalSelfAttention
+from aacvp_cli.network.features import FeatureExtractor
 from aacvp_cli.network.regularization import ConvBnReLU3d, CostRegularizer, DeconvBnReLU3d
 
 
@@ -34,20 +40,39 @@ def onednn_available() -> bool:
     )
 
 
-def _use_onednn(x: torch.Tensor, conv: nn.Module) -> bool:
-    return (
-        x.device.type == "cpu"
-        and x.dtype == torch.float32
-        and conv.weight.dtype == torch.float32
-        and not torch.is_grad_enabled()
-        and not torch.is_autocast_enabled("cpu")
-    )
+def _onednn_dtype(x: torch.Tensor, conv: nn.Module) -> torch.dtype | None:
+    """The dtype a fused oneDNN call runs ``conv`` in for ``x`` (the autocast dtype under CPU
+    autocast, else float32), or None where the reference path must run (autograd, not the
+    CPU, another dtype)."""
+    if x.device.type != "cpu" or torch.is_grad_enabled() or conv.weight.dtype != torch.float32:
+        return None
+    if torch.is_autocast_enabled("cpu"):
+        return torch.get_autocast_dtype("cpu")
+    return torch.float32 if x.dtype == torch.float32 else None
 
 
-def _pointwise_conv(x: torch.Tensor, conv: nn.Conv3d, attr: str) -> torch.Tensor:
+def _weights_as(conv: nn.Module, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``conv``'s weight and bias in ``dtype`` (cast once and kept: inference weights are
+    frozen), weight in the memory format it has."""
+    if dtype == torch.float32:
+        return conv.weight, conv.bias
+    cached = getattr(conv, "_cast_cache", None)
+    if cached is None or cached[0] != dtype:
+        fmt = (torch.channels_last_3d if conv.weight.dim() == 5 else torch.channels_last) \
+            if not conv.weight.is_contiguous() else torch.contiguous_format
+        weight = conv.weight.detach().to(dtype).contiguous(memory_format=fmt)
+        bias = None if conv.bias is None else conv.bias.detach().to(dtype)
+        cached = (dtype, weight, bias)
+        conv._cast_cache = cached
+    return cached[1], cached[2]
+
+
+def _pointwise_conv(x: torch.Tensor, conv: nn.Module, dtype: torch.dtype, attr: str,
+                    scalars: list[float] | None = None) -> torch.Tensor:
+    weight, bias = _weights_as(conv, dtype)
     return torch.ops.mkldnn._convolution_pointwise(
-        x, conv.weight, conv.bias, list(conv.padding), list(conv.stride), list(conv.dilation),
-        conv.groups, attr, [], None,
+        x.to(dtype), weight, bias, list(conv.padding), list(conv.stride), list(conv.dilation),
+        conv.groups, attr, scalars or [], None,
     )
 
 
@@ -55,8 +80,9 @@ class FusedConvReLU3d(ConvBnReLU3d):
     """``ConvBnReLU3d`` with its BatchNorm folded: one oneDNN conv + bias + ReLU."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if isinstance(self[1], nn.Identity) and _use_onednn(x, self[0]):
-            return _pointwise_conv(x, self[0], "relu")
+        dtype = _onednn_dtype(x, self[0])
+        if isinstance(self[1], nn.Identity) and dtype is not None:
+            return _pointwise_conv(x, self[0], dtype, "relu")
         return super().forward(x)
 
 
@@ -65,9 +91,11 @@ class FusedDeconvReLU3d(DeconvBnReLU3d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         deconv = self[0]
-        if isinstance(self[1], nn.Identity) and _use_onednn(x, deconv):
+        dtype = _onednn_dtype(x, deconv)
+        if isinstance(self[1], nn.Identity) and dtype is not None:
+            weight, bias = _weights_as(deconv, dtype)
             return torch.ops.mkldnn._convolution_transpose_pointwise(
-                x, deconv.weight, deconv.bias, list(deconv.padding),
+                x.to(dtype), weight, bias, list(deconv.padding),
                 list(deconv.output_padding), list(deconv.stride), list(deconv.dilation),
                 deconv.groups, "relu", [], None,
             )
@@ -75,12 +103,37 @@ class FusedDeconvReLU3d(DeconvBnReLU3d):
 
 
 class OneDnnConv3d(nn.Conv3d):
-    """``nn.Conv3d`` (zero padding) through oneDNN in float32 CPU inference."""
+    """``nn.Conv3d`` (zero padding) through oneDNN in CPU inference."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.padding_mode == "zeros" and _use_onednn(x, self):
-            return _pointwise_conv(x, self, "none")
+        dtype = _onednn_dtype(x, self)
+        if self.padding_mode == "zeros" and dtype is not None:
+            return _pointwise_conv(x, self, dtype, "none")
         return super().forward(x)
+
+
+class FusedConvLeakyReLU2d(nn.Conv2d):
+    """``nn.Conv2d`` followed by LeakyReLU (``negative_slope``) as one oneDNN call in CPU
+    inference; the LeakyReLU module after it becomes an ``nn.Identity``."""
+
+    negative_slope = 0.1
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        dtype = _onednn_dtype(x, self)
+        if self.padding_mode == "zeros" and dtype is not None:
+            return _pointwise_conv(x, self, dtype, "leaky_relu", [self.negative_slope])
+        return F.leaky_relu(super().forward(x), self.negative_slope)
+
+
+def fuse_conv_leaky_relu(sequence: nn.Sequential) -> None:
+    """In place: every ``Conv2d, LeakyReLU`` pair of ``sequence`` becomes
+    ``FusedConvLeakyReLU2d, Identity`` (same parameters and state-dict keys)."""
+    for i in range(len(sequence) - 1):
+        conv, act = sequence[i], sequence[i + 1]
+        if type(conv) is nn.Conv2d and isinstance(act, nn.LeakyReLU):
+            conv.__class__ = FusedConvLeakyReLU2d
+            conv.negative_slope = act.negative_slope
+            sequence[i + 1] = nn.Identity()
 
 
 def outside_image(kernel: int, height: int, width: int, device) -> torch.Tensor:
@@ -100,6 +153,11 @@ class FastLocalSelfAttention(LocalSelfAttention):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.is_grad_enabled():
             return super().forward(x)
+        if cpu_kernels.usable(x):  # one pass per pixel over the concatenated projections
+            weight = torch.cat([self.query.weight, self.key.weight, self.value.weight])
+            qkv = F.conv2d(x, weight)
+            return cpu_kernels.local_attention(qkv, self.relative_embedding(),
+                                               self.kernel_size, self.heads)
         x = x.contiguous()  # NCHW: the neighbour loops are 1.5-2x slower on NHWC tensors
         b, _, h, w = x.shape
         k, heads, c = self.kernel_size, self.heads, self.out_channels
@@ -157,6 +215,9 @@ def swap_fast_layers(model: nn.Module, onednn_3d: bool = True) -> nn.Module:
     if onednn_3d and onednn_available():
         swaps += [(ConvBnReLU3d, FusedConvReLU3d), (DeconvBnReLU3d, FusedDeconvReLU3d),
                   (nn.Conv3d, OneDnnConv3d)]
+        for module in model.modules():
+            if type(module) is FeatureExtractor:
+                fuse_conv_leaky_relu(module.convs)
     for module in model.modules():
         for base, fast in swaps:
             if type(module) is base:

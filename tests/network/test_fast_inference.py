@@ -5,6 +5,7 @@ import copy
 import pytest
 import torch
 
+from aacvp_cli.network import cpu_kernels
 from aacvp_cli.network.attention import LocalSelfAttention
 from aacvp_cli.network.checkpoint import save_checkpoint
 from aacvp_cli.network.cost_volume import group_correlation
@@ -29,7 +30,8 @@ def _inputs(h=48, w=72, v=3):
 
 
 @pytest.mark.parametrize("heads", [1, 2])
-def test_fast_attention_is_bitwise_the_reference(heads):
+def test_fast_attention_is_bitwise_the_reference(heads, monkeypatch):
+    monkeypatch.setattr(cpu_kernels, "usable", lambda *tensors: False)  # the tensor code
     torch.manual_seed(heads)
     reference = LocalSelfAttention(16, 16, 3, heads).eval()
     fast = copy.deepcopy(reference)
