@@ -1,7 +1,7 @@
 """Time the depth stage of this checkout against another commit, side by side, on one machine.
 
     python benchmarks/bench_compare.py REV [--project ../shared/data/temple_ring] [--refs 8]
-        [--threads 2] [--repeats 1]
+        [--threads 2] [--repeats 1] [--precision auto|bf16|fp32]
 
 Both versions run the real CLI (``aacvp reconstruct --no-fuse --refs ...``) in their own
 process, REV from a temporary ``git worktree`` (its code first on ``PYTHONPATH``),
@@ -31,18 +31,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 
-from machine import cpu_name  # noqa: E402
-
-
-def cpu_flags() -> str:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return "unknown"
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines()
-                  if line.startswith("flags")), [])
-    wanted = [f for f in ("avx512f", "avx512_bf16", "amx_bf16") if f in flags]
-    return ", ".join(wanted) or "none of avx512f / avx512_bf16 / amx_bf16"
+from machine import cpu_flags, cpu_name  # noqa: E402
 
 
 def registered(project: Path) -> list[str]:
@@ -59,16 +48,24 @@ LAUNCH = ("import atexit, resource, sys; atexit.register(lambda: sys.stderr.writ
           "from aacvp_cli.cli.app import main; main()")
 
 
-def run_once(code: Path, project: Path, refs: list[str], threads: int, work: Path) -> dict:
+#: Builds a version's CPU kernels (where it has them) before it is timed: their one-time
+#: compile would otherwise land in the first reference's seconds.
+BUILD = ("try:\n    from aacvp_cli.network.cpu_kernels import load_kernel\nexcept ImportError:\n"
+         "    pass\nelse:\n    load_kernel()")
+
+
+def run_once(code: Path, project: Path, refs: list[str], threads: int, work: Path,
+             precision: str = "auto") -> dict:
     """One ``reconstruct --no-fuse`` with ``code`` first on the path; its timings."""
     out = work / "run"
     shutil.rmtree(out, ignore_errors=True)
     work.mkdir(parents=True, exist_ok=True)
     weights = code / "aacvp_cli" / "weights" / "aacvp_synthetic.pt"
     env = {**os.environ, "PYTHONPATH": str(code), "OMP_NUM_THREADS": str(threads)}
+    subprocess.run([sys.executable, "-c", BUILD], env=env, cwd=work, check=True)
     command = [sys.executable, "-c", LAUNCH, "reconstruct", str(project), "--out", str(out),
                "--no-fuse", "--weights", str(weights), "--threads", str(threads),
-               "--refs", ",".join(refs)]
+               "--refs", ",".join(refs), "--precision", precision]
     start = time.perf_counter()
     # cwd: not this checkout, whose folder would come first on the child's path
     result = subprocess.run(command, env=env, capture_output=True, text=True, cwd=work)
@@ -95,6 +92,7 @@ def main() -> None:
     parser.add_argument("--refs", type=int, default=8, help="consecutive references timed")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--precision", default="auto", help="auto, bf16 or fp32 (both versions)")
     args = parser.parse_args()
     refs = registered(args.project)[: args.refs]
     with tempfile.TemporaryDirectory() as tmp:
@@ -106,11 +104,12 @@ def main() -> None:
             for _ in range(args.repeats):
                 for label, code in (("HEAD", REPO), (args.rev, tree)):
                     rows[label].append(run_once(code, args.project, refs, args.threads,
-                                                Path(tmp) / label))
+                                                Path(tmp) / label, args.precision))
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force",
                             str(tree)], capture_output=True)
-    print(f"CPU: {cpu_name()} ({cpu_flags()}); {args.threads} threads; "
+    print(f"CPU: {cpu_name()} ({cpu_flags()}); {args.threads} threads; precision "
+          f"{args.precision}; "
           f"{args.project.name}, {len(refs)} references, each version with its own weights")
     print("| code | cold s/view | warm s/view | wall s | peak RSS MB |")
     print("|---|---|---|---|---|")

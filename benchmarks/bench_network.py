@@ -1,17 +1,19 @@
 """Benchmark the AACVP-MVSNet forward pass on the CPU: seconds, peak memory, GFLOP, GFLOP/s.
 
-Run: ``python benchmarks/bench_network.py [--threads 2] [--out benchmarks/results_network.md]``.
-Every case runs in its own subprocess, so its peak memory is that process's max RSS
+Run: ``python benchmarks/bench_network.py [--threads 2] [--full] [--compare REV]
+[--out FILE]``. Every case runs in its own subprocess, so its peak memory is that process's max RSS
 (``resource.getrusage``; torch allocations are invisible to tracemalloc); ``base`` is the RSS
 before the measured call (torch, model, inputs), ``peak - base`` what the call added.
 GFLOP: the convolutions and matrix products, counted by ``torch.utils.flop_counter`` on the
 meta device (warping, attention and softmax arithmetic are not counted, their time is).
 
-Cases: whole forward (1 reference + 4 sources) at 640x480 (levels 2, coarsest 160x120) and
-1600x1200 (levels 4, coarsest 100x75), float32 and bfloat16 (``prepare_for_inference``), plus
-the unprepared eval model at 640x480; the components with and without each speed-up; the
-feature pyramid of one 1600x1200 image with and without row chunks; and a training step at
-the paper's 160x128 with the group-wise correlation volume against the variance volume.
+The table: one view (1 reference + 4 sources) at 640x480 (levels 2, coarsest 160x120) and
+1600x1200 (levels 4, coarsest 100x75), float32 and bfloat16 (``prepare_for_inference``), each
+with the CPU kernels and with the tensor code: seconds cold and warm, GFLOP/s, the time
+split and peak RSS. ``--full`` adds the components with and without each speed-up, the
+feature pyramid of one 1600x1200 image with and without row chunks, and a training step at
+the paper's 160x128 with the group-wise correlation volume against the variance volume;
+``--compare REV`` the depth stage of this checkout against commit REV on temple_ring.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from datetime import date
 from pathlib import Path
 
 import torch
-from machine import cpu_name
+from machine import cpu_flags, cpu_name
 
 from aacvp_cli.config import NetworkConfig
 from aacvp_cli.network.fast_inference import prepare_for_inference
@@ -82,21 +84,56 @@ def best_of(fn, repeats: int) -> tuple[float, float]:
     return best
 
 
-def case_forward(size: str, precision: str) -> dict:
+def case_view(size: str, precision: str) -> dict:
+    """Cold and warm seconds of one view (1 reference + 4 sources), with the time split.
+
+    Cold: the whole forward, features of all 5 images inside; warm: the same with the
+    features already computed (as in a project run, where each image's features are cached).
+    Split of the cold run: features, warping + correlation (the cost volumes), 3D U-Net,
+    hypotheses + upsampling, the rest (softmax, depth regression, confidence, glue).
+    """
+    import aacvp_cli.network.model as model_module
+
     h, w, levels = SIZES[size]
     torch.manual_seed(0)
-    model = AACVPMVSNet().eval()
-    if precision != "reference":
-        model = prepare_for_inference(model, "cpu", precision)
+    model = prepare_for_inference(AACVPMVSNet().eval(), "cpu", precision)
     args = scene(h, w)
+    split: dict[str, float] = {}
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            start = time.perf_counter()
+            out = fn(*a, **k)
+            split[name] = split.get(name, 0.0) + time.perf_counter() - start
+            return out
+        return wrapper
+
+    model.pyramid_features = timed("features", model.pyramid_features)
+    model_module.build_cost_volume = timed("cost volume", model_module.build_cost_volume)
+    for name in ("coarse_planes", "upsample_depth", "epipolar_depth_step", "residual_planes"):
+        setattr(model_module, name, timed("hypotheses", getattr(model_module, name)))
+    for regularizer in (model.regularizer, getattr(model, "residual_regularizer", None)):
+        if regularizer is not None:
+            regularizer.forward = timed("3D U-Net", regularizer.forward)
     base = rss_mb()  # max RSS is a high-water mark: read it before the warm-up
     with torch.inference_mode():
-        if size == "640x480":
-            model(*args, levels=levels)  # warm-up (oneDNN kernels for these shapes)
-        repeats = 2 if size == "640x480" and precision != "reference" else 1
-        seconds, cpu = best_of(lambda: model(*args, levels=levels), repeats)
-    gflop = forward_gflop(h, w, levels)
-    return {"seconds": seconds, "cpu": cpu, "base_mb": base, "peak_mb": rss_mb(), "gflop": gflop}
+        model(*args, levels=levels)  # warm-up (oneDNN kernels for these shapes)
+        repeats = 2 if size == "640x480" else 1
+        best_split, cold = {}, float("inf")
+        for _ in range(repeats):
+            split.clear()
+            start = time.perf_counter()
+            model(*args, levels=levels)
+            seconds = time.perf_counter() - start
+            if seconds < cold:
+                cold, best_split = seconds, dict(split)
+        features = model.pyramid_features(args[0].flatten(0, 1), levels)
+        model.pyramid_features = lambda images, lv: features  # cached, as in a project
+        warm = min(best_of(lambda: model(*args, levels=levels), repeats)[0], cold)
+    best_split["rest"] = cold - sum(best_split.values())
+    return {"cold": cold, "warm": warm, "split": best_split, "base_mb": base,
+            "peak_mb": rss_mb(), "gflop": forward_gflop(h, w, levels),
+            "kernels": os.environ.get("AACVP_CPU_KERNELS", "1") != "0"}
 
 
 def case_calibration() -> dict:
@@ -191,16 +228,17 @@ def case_train(mode: str, batch: int = 4) -> dict:
             "batch": batch}
 
 
-def run_case(name: str, threads: int) -> dict:
+def run_case(name: str, threads: int, env: dict | None = None) -> dict:
     cmd = [sys.executable, __file__, "--case", name, "--threads", str(threads)]
-    done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True,
+                          env={**os.environ, **(env or {})})
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def dispatch(name: str) -> dict:
     kind, *rest = name.split(":")
-    if kind == "forward":
-        return case_forward(*rest)
+    if kind == "view":
+        return case_view(*rest)
     if kind == "calibration":
         return case_calibration()
     if kind == "components":
@@ -210,32 +248,47 @@ def dispatch(name: str) -> dict:
     return case_train(rest[0])
 
 
-def report(threads: int) -> str:
+PARTS = ("features", "cost volume", "3D U-Net", "hypotheses", "rest")
+
+
+def view_table(threads: int) -> list[str]:
+    """The per-view table: each size and precision, with the CPU kernels and without."""
+    lines = ["## Per view, 1 reference + 4 sources (random weights)", "",
+             "Cold: features of all 5 images in the timed region; warm: features cached. "
+             "Split of the cold run in seconds: features / warping + correlation / 3D U-Net / "
+             "hypotheses + upsampling / the rest. GFLOP/s of the cold run (convolutions and "
+             "matrix products only). `kernels`: the CPU kernels of `network/cpu_kernels.py`; "
+             "`tensor code`: `AACVP_CPU_KERNELS=0`.", "",
+             "| size | precision | code | cold s | warm s | GFLOP | GFLOP/s | split (s) | "
+             "peak RSS MB |", "|---|---|---|---|---|---|---|---|---|"]
+    for size in SIZES:
+        for precision in ("fp32", "bf16"):
+            for kernels in ("1", "0"):
+                r = run_case(f"view:{size}:{precision}", threads, {"AACVP_CPU_KERNELS": kernels})
+                code = "kernels" if r["kernels"] else "tensor code"
+                split = " / ".join(f"{r['split'].get(p, 0.0):.2f}" for p in PARTS)
+                lines.append(f"| {size} | {precision} | {code} | {r['cold']:.2f} | "
+                             f"{r['warm']:.2f} | {r['gflop']:.0f} | "
+                             f"{r['gflop'] / r['cold']:.0f} | {split} | {r['peak_mb']:.0f} |")
+                print(lines[-1], flush=True)
+    return lines
+
+
+def report(threads: int, full: bool = False) -> str:
     cpu = cpu_name(fallback="unknown CPU")
     lines = [f"# Network benchmark ({date.today()})", "",
-             f"Machine: {platform.processor() or platform.machine()}, {cpu}, "
-             f"{threads} threads, torch {torch.__version__}. The machine was shared with other "
-             f"jobs (load average {os.getloadavg()[0]:.1f} at the start on "
-             f"{os.cpu_count()} cores): "
-             "wall times are the best of 1-2 runs and pessimistic; `CPU s` (user + system "
-             "time of all threads) is the less load-dependent measure of the work.", "",
+             f"Machine: {platform.machine()}, {cpu} ({cpu_flags()}), {threads} threads, "
+             f"torch {torch.__version__}; load average {os.getloadavg()[0]:.1f} at the start "
+             f"on {os.cpu_count()} cores. Wall times are the best of 1-2 runs.", "",
              "Random weights (timing and memory do not depend on them); `reference` is the "
              "eval-mode model as training builds it; fp32 / bf16 are `prepare_for_inference`.",
              ""]
     cal = run_case("calibration", threads)
     lines += ["Load check, Conv3d 16 -> 16 on 8x240x320 (issue 3, idle machine: 113 / 219 / 425 "
               "GFLOP/s): " + ", ".join(f"{k} {v:.0f}" for k, v in cal.items()) + " GFLOP/s.", ""]
-    lines += ["## Forward, 1 reference + 4 sources", "",
-              "| size | levels | precision | seconds | CPU s | peak RSS MB | added MB | GFLOP | "
-              "GFLOP/s |", "|---|---|---|---|---|---|---|---|---|"]
-    for size in SIZES:
-        for precision in (["reference"] if size == "640x480" else []) + ["fp32", "bf16"]:
-            r = run_case(f"forward:{size}:{precision}", threads)
-            added = r["peak_mb"] - r["base_mb"]
-            lines.append(f"| {size} | {SIZES[size][2]} | {precision} | {r['seconds']:.2f} | "
-                         f"{r['cpu']:.1f} | {r['peak_mb']:.0f} | {added:.0f} | "
-                         f"{r['gflop']:.0f} | {r['gflop'] / r['seconds']:.0f} |")
-            print(lines[-1], flush=True)
+    lines += view_table(threads)
+    if not full:
+        return "\n".join(lines) + "\n"
     lines += ["", "## Components at 640x480: wall s / CPU s (best of 2)", "",
               "| variant | features (1 image) | attention alone | 3D U-Net (4x8x480x640) |",
               "|---|---|---|---|"]
@@ -269,12 +322,23 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--case", help="internal: run one case and print its JSON")
     parser.add_argument("--out", type=Path, help="also write the markdown report here")
+    parser.add_argument("--full", action="store_true",
+                        help="also the component, feature-chunk and training-step sections")
+    parser.add_argument("--compare", metavar="REV",
+                        help="also time the depth stage against commit REV (bench_compare.py)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.case:
         print(json.dumps(dispatch(args.case)))
         return
-    text = report(args.threads)
+    text = report(args.threads, args.full)
+    if args.compare:
+        text += "\n## Against " + args.compare + " (bench_compare.py)\n"
+        for precision in ("fp32", "bf16"):
+            done = subprocess.run([sys.executable, str(Path(__file__).with_name(
+                "bench_compare.py")), args.compare, "--threads", str(args.threads), "--refs",
+                "4", "--precision", precision], capture_output=True, text=True, check=True)
+            text += "\n" + done.stdout
     print(text)
     if args.out:
         args.out.write_text(text)

@@ -17,3 +17,14 @@ def cpu_name(fallback: str | None = None) -> str:
     except OSError:
         pass
     return fallback if fallback is not None else platform.processor() or platform.machine()
+
+
+def cpu_flags() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown"
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines()
+                  if line.startswith("flags")), [])
+    wanted = [f for f in ("avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return ", ".join(wanted) or "none of avx512f / avx512_bf16 / amx_bf16"

@@ -26,6 +26,7 @@ from aacvp_cli.cli.options import (
     NumSrcOpt,
     OutOpt,
     OverwriteOpt,
+    PlanesOpt,
     PrecisionOpt,
     PresetOpt,
     ProjectArg,
@@ -35,6 +36,7 @@ from aacvp_cli.cli.options import (
     TileOpt,
     WeightsOpt,
     WorkersOpt,
+    parse_planes,
     ray_options,
 )
 from aacvp_cli.cli.render import StageBars, print_summary, show_stage
@@ -63,11 +65,13 @@ def _auto_or_int(value: str, option: str) -> int | None:
 
 
 def build_config(preset: str, levels: str, tile: str, *, max_memory: float | None = None,
-                 depth_range: tuple[float, float] | None = None, **options):
+                 depth_range: tuple[float, float] | None = None, planes: str | None = None,
+                 **options):
     """The preset's ``InferenceConfig`` with the options of ``depth`` and ``reconstruct`` applied,
     by their parameter names: ``levels`` and ``tile`` (auto or a number), ``max_memory`` (GB),
-    ``depth_range`` (MIN MAX) and every other option that was given (not None), named as its
-    config field. Both commands call this, so an option is translated in one place."""
+    ``depth_range`` (MIN MAX), ``planes`` (COARSE,RESIDUAL) and every other option that was
+    given (not None), named as its config field. Both commands call this, so an option is
+    translated in one place."""
     from aacvp_cli.config import INFERENCE_PRESETS
 
     if preset not in INFERENCE_PRESETS:
@@ -78,6 +82,9 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
         given["max_memory_gb"] = max_memory
     if depth_range is not None:
         given["depth_range"] = (float(depth_range[0]), float(depth_range[1]))
+    if planes is not None:
+        given["depth"] = dataclasses.replace(INFERENCE_PRESETS[preset].depth,
+                                             **parse_planes(planes))
     return dataclasses.replace(INFERENCE_PRESETS[preset], levels=_auto_or_int(levels, "--levels"),
                                tile=_auto_or_int(tile, "--tile"), **given)
 
@@ -105,6 +112,7 @@ def depth_command(
     weights: WeightsOpt = None,
     preset: PresetOpt = "default",
     num_src: NumSrcOpt = None,
+    planes: PlanesOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
     tile: TileOpt = "auto",
@@ -128,7 +136,7 @@ def depth_command(
 
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
                           max_memory=max_memory, precision=precision, device=device,
-                          threads=threads, depth_range=depth_range)
+                          threads=threads, depth_range=depth_range, planes=planes)
     summary = depth(project, images, out, refs, config, weights, overwrite,
                     progress=StageBars(echo_failures=len(refs) > 1, transient=True),
                     model=model).summary
@@ -149,6 +157,7 @@ def reconstruct_command(
     weights: WeightsOpt = None,
     preset: PresetOpt = "default",
     num_src: NumSrcOpt = None,
+    planes: PlanesOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
     tile: TileOpt = "auto",
@@ -176,7 +185,7 @@ def reconstruct_command(
 
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
                           max_memory=max_memory, precision=precision, device=device,
-                          threads=threads, depth_range=depth_range)
+                          threads=threads, depth_range=depth_range, planes=planes)
     cluster = ray_options(ray, ray_address, workers, cpus_per_worker, gpus_per_worker)
     result = reconstruct(project, out, images, split_refs(refs), config, weights, overwrite,
                          fuse_cloud=not no_fuse, cluster=cluster,

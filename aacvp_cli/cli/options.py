@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from aacvp_cli.distributed.ray_depth import RayOptions
+from aacvp_cli.errors import InputError
 
 ProjectArg = Annotated[
     Path,
@@ -49,6 +50,9 @@ DepthRangeOpt = Annotated[
 PhotometricOpt = Annotated[float, typer.Option(
     "--photometric", min=0.0, help="Weight of the photometric loss (SSIM + L1 of the warped "
     "sources, with edge-aware smoothness) on real images; 0: their sparse points only.")]
+PlanesOpt = Annotated[str | None, typer.Option(
+    "--planes", metavar="COARSE,RESIDUAL", help="Depth hypotheses of the coarsest level and of "
+    "every finer one (default 48,8; fewer is faster, see the README's speed section).")]
 NumSrcOpt = Annotated[int | None, typer.Option(
     "--num-src", help="Source views per reference (default 4, or the preset's).")]
 WeightsOpt = Annotated[
@@ -141,3 +145,13 @@ def ray_options(ray: bool, address: str | None, workers: int | None, cpus: float
 
     require_ray()
     return RayOptions(address, workers, cpus, gpus)
+
+
+def parse_planes(value: str) -> dict[str, int]:
+    """``"48,8"`` -> the DepthConfig fields; InputError naming the option otherwise."""
+    parts = [p.strip() for p in value.split(",")]
+    if len(parts) != 2 or not all(p.isdigit() for p in parts) or int(parts[0]) < 2 \
+            or int(parts[1]) < 2:
+        raise InputError(f"--planes takes COARSE,RESIDUAL, two whole numbers of at least 2 "
+                         f"(e.g. 48,8), not {value!r}.")
+    return {"coarse_planes": int(parts[0]), "residual_planes": int(parts[1])}

@@ -127,7 +127,7 @@ def local_attention(qkv: torch.Tensor, rel: torch.Tensor, kernel_size: int,
     Neighbours outside the image are left out of the softmax (``attention.py``'s rule).
     """
     out = load_kernel().local_attention(
-        qkv.permute(0, 2, 3, 1).contiguous(), rel.float().reshape(rel.shape[0], -1).contiguous(),
+        qkv.permute(0, 2, 3, 1).contiguous(), rel.float().flatten(1).t().contiguous(),  # (k*k, C)
         kernel_size, heads,
     )
     return out.permute(0, 3, 1, 2)

@@ -32,6 +32,14 @@ def test_depth_from_inside_the_project_by_id_and_by_name(project, weights, monke
     assert names == ["0002.jpg", "0004.jpg"] and "processed" in views["references"][0]
 
 
+def test_planes_reach_the_depth_search_and_the_config_record(project, weights):
+    result = run("depth", project, "--ref", "1", "--weights", weights, "--planes", "16,4", *FAST)
+    assert result.exit_code == 0, result.output
+    record = json.loads((project / "aacvp" / "run.json").read_text())
+    depth = record["config"]["depth"]
+    assert (depth["coarse_planes"], depth["residual_planes"]) == (16, 4)
+
+
 def test_reconstruct_reports_a_corrupt_image_and_finishes_the_others(project, weights):
     (project / "images" / "0001.jpg").write_bytes(b"\xff\xd8garbage")
     result = run("reconstruct", project, "--refs", "1,2", "--refs", "3", "--no-fuse",
@@ -80,6 +88,8 @@ def test_interrupt_exits_130_and_keeps_what_was_finished(project, weights, monke
     (["--threads", "0"], ["--threads"]),
     (["--precision", "fp8"], ["precision"]),
     (["--depth-range", "5", "1"], ["--depth-range"]),
+    (["--planes", "48"], ["--planes", "COARSE,RESIDUAL"]),
+    (["--planes", "48,1"], ["--planes"]),
     (["--ref", "nosuch.jpg"], ["nosuch.jpg", "registered"]),
     (["--ref", "0000.jpeg"], ["did you mean 0000.jpg"]),
 ])

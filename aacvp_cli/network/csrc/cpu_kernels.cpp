@@ -14,7 +14,7 @@
 // count (B, D, H, W), updated.
 //
 // local_attention: the local self-attention of attention.py after its 1x1 projections.
-// Shapes: qkv (B, H, W, 3C) contiguous (query, key, value channels); rel (C, k * k) float32
+// Shapes: qkv (B, H, W, 3C) contiguous (query, key, value channels); rel (k * k, C) float32
 // relative embedding; -> (B, H, W, C) in qkv's dtype. Neighbours outside the image are left
 // out of the softmax.
 #include <torch/extension.h>
@@ -93,6 +93,7 @@ void accumulate(const torch::Tensor& ref, const torch::Tensor& src, const torch:
           }
           for (int64_t g = 0; g < G; ++g) {
             float acc = 0.0f;
+#pragma omp simd reduction(+ : acc)
             for (int64_t k = g * CG; k < (g + 1) * CG; ++k) acc += prod[k];
             corr[g] = acc * inv_cg;
           }
@@ -140,10 +141,12 @@ void attention_impl(const torch::Tensor& qkv, const torch::Tensor& rel, torch::T
           inside[n] = yy >= 0 && yy < H && xx >= 0 && xx < W;
           if (!inside[n]) continue;
           const scalar_t* key = qkv_p + ((b * H + yy) * W + xx) * 3 * C + C;
+          const float* rel_n = rel_p + n * C;
           for (int64_t h = 0; h < heads; ++h) {
             float sum = 0.0f;
+#pragma omp simd reduction(+ : sum)
             for (int64_t c = h * CG; c < (h + 1) * CG; ++c) {
-              sum += q[c] * (static_cast<float>(key[c]) + rel_p[c * N + n]);
+              sum += q[c] * (static_cast<float>(key[c]) + rel_n[c]);
             }
             logits[h * N + n] = sum;
           }
@@ -168,6 +171,7 @@ void attention_impl(const torch::Tensor& qkv, const torch::Tensor& rel, torch::T
             const int64_t yy = y + n / kernel - pad, xx = x + n % kernel - pad;
             const scalar_t* value = qkv_p + ((b * H + yy) * W + xx) * 3 * C + 2 * C;
             const float weight = logits[h * N + n] * inv;
+#pragma omp simd
             for (int64_t c = h * CG; c < (h + 1) * CG; ++c) {
               acc[c] += weight * static_cast<float>(value[c]);
             }
