@@ -54,7 +54,7 @@ def load_kernel():
         name = f"aacvp_kernels_{_cpu_tag()}_{hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:8]}"
         build = Path(cpp_extension._get_build_directory(name, verbose=False))
         if not (build / f"{name}.so").exists():
-            log.info("compiling the CPU kernels (once for this CPU, about a minute)")
+            log.warning("compiling the CPU kernels for this machine (once, under a minute)")
         native = ["-march=native"] if platform.machine().lower() in ("x86_64", "amd64") else []
         return cpp_extension.load(name=name, sources=[str(SOURCE)],
                                   extra_cflags=["-O3", "-fopenmp", *native],

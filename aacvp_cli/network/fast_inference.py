@@ -16,6 +16,7 @@ import platform
 
 import torch
 
+from aacvp_cli.network import cpu_kernels
 from aacvp_cli.network.fast_layers import swap_fast_layers
 from aacvp_cli.network.model import AACVPMVSNet
 from aacvp_cli.network.regularization import fold_batchnorm, untie
@@ -65,9 +66,10 @@ def prepare_for_inference(
       ``auto`` (bf16 where the device runs it natively, see ``bf16_native``);
     - ``channels_last`` (default: on the CPU): NHWC 2D convolutions (the attention stays
       NCHW, where it is faster), NDHWC 3D U-Net weights and cost volumes;
-    - fast inference layers (``fast_layers.swap_fast_layers``): attention and U-Net always
-      (bitwise the reference arithmetic, fewer temporaries), fused oneDNN 3D convolutions on
-      the CPU in float32.
+    - fast inference layers (``fast_layers.swap_fast_layers``): attention and U-Net always,
+      fused oneDNN convolutions with their activation on the CPU (float32 and bfloat16), and
+      on the CPU the kernels of ``cpu_kernels`` (fused plane sweep + correlation, one-pass
+      attention), compiled here the first time on a machine.
 
     The result computes the same function as ``model.eval()`` up to rounding: fp32 depths
     agree to ~1e-6 relative; bf16 logits differ by up to ~10 % of their spread (random
@@ -91,5 +93,7 @@ def prepare_for_inference(
         for regularizer in regularizers:
             regularizer.to(memory_format=torch.channels_last_3d)
     swap_fast_layers(model, onednn_3d=device.type == "cpu")
+    if device.type == "cpu":
+        cpu_kernels.load_kernel()  # built here, once, rather than inside the first view
     model.inference_ready = True
     return model
