@@ -572,7 +572,9 @@ def export_mvsnet(project: Path, out: Path, config: MvsnetExportConfig | None = 
     project = select_model(project, model)
     scene, _ = open_project(project, images, run, check_images=True)
     out_dir = ensure_writable_dir(out, "--out")
-    entries = plan_references(scene, num_src=config.num_src, depth_range=config.depth_range)
+    # pair.txt lists num_src sources for every reference (readers expect a full list)
+    entries = plan_references(scene, num_src=config.num_src, depth_range=config.depth_range,
+                              min_sources=None)
     with _stage(progress, len(entries)) as on_image:
         write_mvsnet(scene, entries, out_dir, num_depth=config.num_depth,
                      colmap_pixels=config.colmap_pixels, on_image=on_image)

@@ -18,7 +18,7 @@ from aacvp_cli.io.views_json import ReferenceEntry, ViewsFile, read_views_json, 
 from aacvp_cli.scene.model import Scene
 from aacvp_cli.scene.plan import reference_entry, views_file
 from aacvp_cli.scene.ranges import DEFAULT_MARGIN, estimate_depth_range, require_points
-from aacvp_cli.scene.views import select_sources
+from aacvp_cli.scene.views import DEPTH_MIN_SOURCES, select_sources
 
 
 @dataclass
@@ -45,7 +45,8 @@ def plan_depth(
     """
     require_points(scene, depth_range)
     plan = DepthPlan([], [])
-    for selection in select_sources(scene, num_src=num_src, refs=refs):
+    for selection in select_sources(scene, num_src=num_src, refs=refs,
+                                    min_sources=DEPTH_MIN_SOURCES):
         view = scene.views[selection.ref]
         if not selection.sources:
             plan.failures[view.name] = (

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from aacvp_cli.io.views_json import ReferenceEntry, SourceEntry, ViewsFile
 from aacvp_cli.scene.model import Scene
 from aacvp_cli.scene.ranges import DEFAULT_MARGIN, estimate_depth_range, require_points
-from aacvp_cli.scene.views import SourceSelection, select_sources
+from aacvp_cli.scene.views import DEPTH_MIN_SOURCES, SourceSelection, select_sources
 
 
 def reference_entry(scene: Scene, selection: SourceSelection, depth) -> ReferenceEntry:
@@ -31,15 +31,19 @@ def plan_references(
     depth_range: tuple[float, float] | None = None,
     refs: Sequence[int] | None = None,
     margin: float = DEFAULT_MARGIN,
+    min_sources: int | None = DEPTH_MIN_SOURCES,
 ) -> list[ReferenceEntry]:
     """Sources and depth range of every reference (or of ``refs``, indices into the views).
 
-    ``depth_range`` overrides every range. Raises ``InputError`` when a range cannot be
-    estimated (empty points3D without an override).
+    ``min_sources``: unscored sources top a reference up to this many (the depth stage's
+    rule by default; None fills all ``num_src``). ``depth_range`` overrides every range.
+    Raises ``InputError`` when a range cannot be estimated (empty points3D without an
+    override).
     """
     require_points(scene, depth_range)
     entries = []
-    for selection in select_sources(scene, num_src=num_src, refs=refs):
+    for selection in select_sources(scene, num_src=num_src, refs=refs,
+                                    min_sources=min_sources):
         depth = estimate_depth_range(
             scene, selection.ref, selection.sources, margin=margin, override=depth_range
         )

@@ -5,7 +5,10 @@ Every sparse point seen by views ``a`` and ``b`` adds ``w(angle)`` to ``score[a,
 piecewise Gaussian: 1 at 5 degrees, sigma 1 degree below and 10 degrees above, 0 under 1 degree
 (too little parallax to tell depths apart). Sources need a score of at least ``MIN_SCORE``; a
 reference without enough of them is topped up with (or, with none, falls back to) the nearest
-camera centres with a similar viewing direction.
+camera centres with a similar viewing direction. Depth maps top up only to
+``DEPTH_MIN_SOURCES``: the cost volume averages its sources, and a view that does not
+triangulate the reference's points (dino_sparse_ring's neighbours 45 degrees away) drags the
+average of the good ones down (sparse check 0.830 -> 0.907 within 1 % without them).
 """
 
 from __future__ import annotations
@@ -26,6 +29,9 @@ SIGMA_ABOVE_DEG = 10.0
 MIN_ANGLE_DEG = 1.0
 #: A source needs at least this score (one point at the best angle) to count as covisible.
 MIN_SCORE = 1.0
+#: Depth maps are topped up with unscored sources only to this many (fusion and training
+#: samples still fill every slot).
+DEPTH_MIN_SOURCES = 2
 #: Fallback candidates must look within this angle of the reference's viewing direction.
 FALLBACK_MAX_DIRECTION_DEG = 60.0
 #: View pairs processed per numpy chunk (bounds the memory of the vectorised scoring).
@@ -187,11 +193,13 @@ def select_from_scores(
     directions: np.ndarray,
     num_src: int = 4,
     min_score: float = MIN_SCORE,
+    min_sources: int | None = None,
 ) -> SourceSelection:
     """Top ``num_src`` sources of one reference from precomputed score matrices.
 
     Views scoring at least ``min_score`` come first (best first, more shared points on ties);
-    free slots are filled from :func:`_top_up_order` and flagged as ``fallback``.
+    free slots, up to ``min_sources`` sources in all (None: all ``num_src``), are filled from
+    :func:`_top_up_order` and flagged as ``fallback``.
 
     Shapes: scores, shared (V, V); centers, directions (V, 3) (unit viewing directions).
     """
@@ -201,9 +209,10 @@ def select_from_scores(
     scored = scored[np.lexsort((scored, -shared[ref, scored], -row[scored]))][:num_src]
     chosen = [int(i) for i in scored]
     fallback = False
-    if len(chosen) < num_src:
+    wanted = num_src if min_sources is None else min(num_src, min_sources)
+    if len(chosen) < wanted:
         for cand in _top_up_order(ref, scores, shared, centers, directions, len(scored) > 0):
-            if len(chosen) >= num_src:
+            if len(chosen) >= wanted:
                 break
             if cand not in chosen:
                 chosen.append(cand)
@@ -224,19 +233,22 @@ def scene_score_matrix(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def select_sources(
-    scene: Scene, num_src: int = 4, refs: Sequence[int] | None = None
+    scene: Scene, num_src: int = 4, refs: Sequence[int] | None = None,
+    min_sources: int | None = None,
 ) -> list[SourceSelection]:
     """Source views of every reference (or of ``refs``, indices into ``scene.views``).
 
     A reference that shares no scored point with any view gets the fallback sources and a
-    warning; one with fewer than ``num_src`` scored neighbours is topped up from the fallback.
+    warning; one with fewer than ``num_src`` scored neighbours is topped up from the fallback
+    to ``min_sources`` sources (None: to ``num_src``; depth maps use ``DEPTH_MIN_SOURCES``).
     """
     scores, shared = scene_score_matrix(scene)
     centers = np.array([v.center for v in scene.views]).reshape(-1, 3)
     directions = np.array([v.viewing_direction for v in scene.views]).reshape(-1, 3)
     out, isolated = [], []
     for ref in range(len(scene.views)) if refs is None else refs:
-        selection = select_from_scores(ref, scores, shared, centers, directions, num_src)
+        selection = select_from_scores(ref, scores, shared, centers, directions, num_src,
+                                       min_sources=min_sources)
         if selection.fallback and not np.any(scores[ref] >= MIN_SCORE):
             isolated.append(scene.views[ref].name)
         elif selection.fallback:

@@ -26,7 +26,10 @@ def test_views_writes_views_json_and_prints_tables(project, tmp_path):
     views = read_views_json(tmp_path / "out" / "views.json")
     assert len(views.references) == 6 and views.meta["num_src"] == 3
     first = views.references[0]
-    assert len(first.sources) == 3 and first.depth_range[0] < first.depth_range[1]
+    assert first.depth_range[0] < first.depth_range[1]
+    # Up to 3 scored sources each; unscored ones only top a reference up to 2.
+    counts = [len(r.sources) for r in views.references]
+    assert all(2 <= c <= 3 for c in counts), counts
     assert first.name in result.stdout and "shared" in result.stdout
 
 

@@ -156,8 +156,8 @@ def test_plan_failures_do_not_stop_the_other_references(project, weights, monkey
             raise InputError("No sparse point lies in front of image 0000.jpg.")
         return real_range(scene, ref, *args, **kwargs)
 
-    def no_sources(scene, num_src, refs):
-        out = real_sources(scene, num_src=num_src, refs=refs)
+    def no_sources(scene, num_src, refs, **kwargs):
+        out = real_sources(scene, num_src=num_src, refs=refs, **kwargs)
         out[1].sources = []
         return out
 

@@ -9,9 +9,15 @@ import numpy as np
 import pycolmap
 import pytest
 
+from aacvp_cli.inference.plan import plan_depth
 from aacvp_cli.scene.colmap import load_scene
 from aacvp_cli.scene.model import Scene, View
-from aacvp_cli.scene.views import angle_weight, score_matrix, select_sources
+from aacvp_cli.scene.views import (
+    DEPTH_MIN_SOURCES,
+    angle_weight,
+    score_matrix,
+    select_sources,
+)
 from tests.colmap_projects import look_at, make_project, shared_project, synthesize
 
 K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
@@ -66,6 +72,20 @@ def test_topping_up_with_a_nearby_camera():
     scene = ring_scene([0.0, 15.0, 5.0, 0.5])
     (sel,) = select_sources(scene, num_src=3, refs=[0])
     assert sel.sources == [2, 1, 3] and sel.fallback and sel.scores[2] == 0
+
+
+def test_depth_maps_top_up_only_to_two_sources():
+    # Views 2 and 1 triangulate the reference's points; view 3 (0.5 deg) does not: a depth
+    # map averages its sources, so it is left out once two scored ones exist.
+    scene = ring_scene([0.0, 15.0, 5.0, 0.5])
+    (sel,) = select_sources(scene, num_src=3, refs=[0], min_sources=DEPTH_MIN_SOURCES)
+    assert sel.sources == [2, 1] and not sel.fallback
+    (entry,) = plan_depth(scene, refs=[0], num_src=3).entries
+    assert [s.name for s in entry.sources] == [scene.views[2].name, scene.views[1].name]
+    # One scored source: topped up to two.
+    scene = ring_scene([0.0, 5.0, 0.5])
+    (sel,) = select_sources(scene, num_src=4, refs=[0], min_sources=DEPTH_MIN_SOURCES)
+    assert sel.sources == [1, 2] and sel.fallback
 
 
 def test_fallback_for_an_isolated_view_warns(caplog):
