@@ -76,12 +76,23 @@ def usable(*tensors: torch.Tensor) -> bool:
 
 def gwc_applicable(ref_features: torch.Tensor, src_features: list[torch.Tensor],
                    groups: int) -> bool:
-    """Whether ``gwc_volume`` can serve this call: CPU, no autograd, float32, <= 16 groups."""
+    """Whether ``gwc_volume`` can serve this call: CPU, no autograd, float32, at most 64
+    channels in at most 16 groups (the kernel's limits)."""
     tensors = [ref_features, *src_features]
+    channels = ref_features.shape[1]
     return (
         all(t.dtype == torch.float32 for t in tensors)
-        and groups <= 16 and ref_features.shape[1] % groups == 0
+        and groups <= 16 and channels <= 64 and channels % groups == 0
         and usable(*tensors)
+    )
+
+
+def attention_applicable(x: torch.Tensor, channels: int, kernel_size: int, heads: int) -> bool:
+    """Whether ``local_attention`` can serve this layer: CPU, no autograd, at most 64
+    channels, a kernel of at most 7 and 256 logits per pixel (the kernel's limits)."""
+    return (
+        channels <= 64 and kernel_size <= 7 and heads * kernel_size**2 <= 256
+        and usable(x)
     )
 
 

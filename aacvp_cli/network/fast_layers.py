@@ -153,7 +153,8 @@ class FastLocalSelfAttention(LocalSelfAttention):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.is_grad_enabled():
             return super().forward(x)
-        if cpu_kernels.usable(x):  # one pass per pixel over the concatenated projections
+        if cpu_kernels.attention_applicable(x, self.out_channels, self.kernel_size,
+                                            self.heads):  # one pass per pixel
             weight = torch.cat([self.query.weight, self.key.weight, self.value.weight])
             qkv = F.conv2d(x, weight)
             return cpu_kernels.local_attention(qkv, self.relative_embedding(),

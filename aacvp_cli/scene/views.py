@@ -8,7 +8,7 @@ reference without enough of them is topped up with (or, with none, falls back to
 camera centres with a similar viewing direction. Depth maps top up only to
 ``DEPTH_MIN_SOURCES``: the cost volume averages its sources, and a view that does not
 triangulate the reference's points (dino_sparse_ring's neighbours 45 degrees away) drags the
-average of the good ones down (sparse check 0.830 -> 0.907 within 1 % without them).
+average of the good ones down (sparse check 0.830 -> 0.906 within 1 % without them).
 """
 
 from __future__ import annotations

@@ -94,3 +94,16 @@ def test_switched_off_kernels_leave_the_tensor_code(monkeypatch):
         assert volume.shape == (1, 4, 2, 23, 31)
     finally:
         cpu_kernels.load_kernel.cache_clear()
+
+
+def test_layers_beyond_the_kernels_limits_run_the_tensor_code():
+    reference = LocalSelfAttention(16, 16, 9, 1).eval()  # the kernel takes k <= 7
+    fast = LocalSelfAttention(16, 16, 9, 1).eval()
+    fast.load_state_dict(reference.state_dict())
+    fast.__class__ = FastLocalSelfAttention
+    x = torch.randn(1, 16, 11, 12)
+    with torch.inference_mode():
+        assert torch.equal(fast(x), reference(x))
+        inputs = _sweep_inputs(b=1, c=80, d=2, sources=1)  # the kernel takes C <= 64
+        assert not cpu_kernels.gwc_applicable(inputs[0], inputs[1], 4)
+        assert build_cost_volume(*inputs, groups=4).shape == (1, 4, 2, 23, 31)
