@@ -30,6 +30,7 @@ ROWS = [
     ("  ... with relative units", dict(loss_units="relative")),
     ("  ... with linear planes", dict(network=NetworkConfig(coarse_spacing="depth"))),
     ("  ... with shared norms", dict(network=NetworkConfig(level_norms=False))),
+    ("  ... plus the coarse planes' cross-entropy (weight 1)", dict(coarse_ce=1.0)),
 ]
 
 
@@ -38,6 +39,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=150)
     parser.add_argument("--size", default="80x64")
     parser.add_argument("--precision", default="auto")
+    parser.add_argument("--only", type=int, nargs="*", help="row numbers to run (default all)")
     args = parser.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
     print(f"{args.iterations} iterations, {args.size}, 3 views, 2 levels, precision "
@@ -46,7 +48,9 @@ def main() -> None:
           "eval within 1 % | s |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as tmp:
-        for name, change in ROWS:
+        for row, (name, change) in enumerate(ROWS):
+            if args.only and row not in args.only:
+                continue
             r = overfit_one_sample(Path(tmp), iterations=args.iterations, size=size,
                                    precision=args.precision, **change)
             print(f"| {name} | {r.losses[0]:.2f} | {min(r.losses):.3f} | {r.abs_rel:.4f} | "

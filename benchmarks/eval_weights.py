@@ -2,8 +2,10 @@
 
 For each checkpoint: held-out synthetic scenes (``aacvp synth`` seeds from 2,000,000, 640x480,
 ``reconstruct --no-fuse`` then ``eval depth``: AbsRel and share within 1 %, and the
-confidence's sparsification gain), and the label-free sparse check (``eval sparse``) of the
-chosen projects, every image unless ``--refs-per-project`` limits it (spread references).
+confidence's sparsification gain; AbsRel and within 1 % again on the pixels that at least two
+of the sources see, the ones a plane sweep can match: ``error_breakdown.py``), and the
+label-free sparse check (``eval sparse``) of the chosen projects, every image unless
+``--refs-per-project`` limits it (spread references).
 Extra ``reconstruct`` options (``--levels 3`` say) go after ``--``. Prints a Markdown table.
 
     python benchmarks/eval_weights.py W1.pt [W2.pt ...] --projects temple_ring dino_sparse_ring \
@@ -28,6 +30,7 @@ sys.path.insert(0, str(REPO))
 
 from aacvp_cli.evaluation.confidence import sparsification  # noqa: E402
 from benchmarks.bench_confidence import pooled  # noqa: E402
+from benchmarks.error_breakdown import collect  # noqa: E402
 
 AACVP = [str(Path(sys.executable).parent / "aacvp")]
 
@@ -74,7 +77,8 @@ def main() -> None:
             "--seed", 2_000_000, "--family", family)
     scenes = sorted(p for p in synth.glob("scene_*") if p.is_dir())[: args.synth_scenes]
     label = "synthetic" if family == "clutter" else f"synthetic {family}"
-    header = ["weights", f"{label} AbsRel", f"{label} within 1 %", "confidence gain"]
+    header = ["weights", f"{label} AbsRel", f"{label} within 1 %",
+              "seen by >= 2 sources: AbsRel / within 1 %", "confidence gain"]
     header += [f"{p} within 1 %" for p in args.projects]
     print(f"reconstruct options: {' '.join(extra) or 'defaults'}")
     print("| " + " | ".join(header) + " | seconds |")
@@ -94,10 +98,12 @@ def main() -> None:
                 e, c = pooled(run, scene)
                 errors.append(e), confs.append(c)
             gain = sparsification(np.concatenate(errors), np.concatenate(confs)).gain
+            pixels = collect(args.work / tag / synth.name, synth)
+            seen = pixels["rel"][pixels["visible"] >= 2]
             cells += [f"{np.mean(sums['abs_rel']):.4f}", f"{np.mean(sums['within']):.3f}",
-                      f"{gain:.3f}"]
+                      f"{seen.mean():.4f} / {(seen < 0.01).mean():.3f}", f"{gain:.3f}"]
         else:
-            cells += ["", "", ""]
+            cells += ["", "", "", ""]
         for name in args.projects:
             project = args.data / name
             run = args.work / tag / name

@@ -80,6 +80,13 @@ def train_command(
         "--loss-units", help="Depth error unit of the loss: planes (each level's own plane "
         "spacing), relative (percent of depth) or range (the old linear coarse spacing).")
     ] = TRAIN.loss_units,
+    min_visible: Annotated[int, typer.Option(
+        "--min-visible", min=0, help="Supervise synthetic pixels only where at least this many "
+        "of the sample's sources see them (0: every pixel with depth).")] = TRAIN.min_visible,
+    coarse_ce: Annotated[float, typer.Option(
+        "--coarse-ce", min=0.0, help="Weight of the cross-entropy of the coarse planes' "
+        "probabilities against the true depth's plane, added to the depth loss (0: off).")
+    ] = TRAIN.coarse_ce,
     coarse_spacing: Annotated[str, typer.Option(
         "--coarse-spacing", help="Coarse planes uniform in inverse depth or in depth "
         "(recorded in the checkpoint, used again at inference).")
@@ -105,6 +112,7 @@ def train_command(
         seed=seed, device=device, train_scenes=scenes, object_scenes=object_scenes,
         max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
+        coarse_ce=coarse_ce, min_visible=min_visible,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
         network=_network(coarse_spacing, level_norms),

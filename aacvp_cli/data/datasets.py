@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import torch
 
+from aacvp_cli.geometry.visibility import visible_count
 from aacvp_cli.io.atomic import atomic_open
 from aacvp_cli.scene.ranges import depth_range_from_depths
 from aacvp_cli.scene.views import score_matrix, select_from_scores
@@ -73,13 +74,17 @@ def missing_seeds(cache: Path, seeds: range, family: str = "clutter") -> list[in
 
 @dataclass(frozen=True)
 class SampleConfig:
-    """num_views: V (reference + sources); size: (W, H) of a sample; scale_jitter: max zoom."""
+    """num_views: V (reference + sources); size: (W, H) of a sample; scale_jitter: max zoom;
+    min_visible: keep ground truth only where that many of the sample's sources see it."""
 
     num_views: int = 3
     size: tuple[int, int] = (160, 128)
     scale_jitter: float = 1.25
     colour_jitter: bool = True
     source_pool: int = 4
+    #: Ground truth only where at least this many of the sample's sources see the pixel
+    #: (geometry/visibility.py; 0: everywhere). Synthetic scenes only: sparse depth is kept.
+    min_visible: int = 0
 
 
 def load_scene_arrays(path: Path) -> dict[str, np.ndarray]:
@@ -192,6 +197,11 @@ def make_sample(
             images.append(img / 255.0)
         Ks.append(k)
         depth = dep if i == 0 else depth
+    if cfg.min_visible > 0 and not bool(arrays.get("sparse_depth", False)):
+        poses = arrays["cam_from_world"]
+        seen = visible_count(depth, Ks[0], poses[ref], [
+            (arrays["depths"][s], arrays["K"][s], poses[s]) for s in sources])
+        depth = np.where(seen >= cfg.min_visible, depth, 0.0).astype(depth.dtype)
     return {
         "images": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float(),
         "K": torch.from_numpy(np.stack(Ks)).float(),

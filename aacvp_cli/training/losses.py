@@ -137,6 +137,44 @@ def multilevel_loss(
     return total, parts
 
 
+def plane_classification_loss(
+    prob: torch.Tensor, target: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor,
+    inverse: bool = True,
+) -> torch.Tensor:
+    """Cross-entropy of the coarse plane probabilities against the true depth's plane.
+
+    The target is "two-hot": the true depth's fractional plane index ``t`` (uniform in inverse
+    depth or in depth, as the planes were placed) puts ``1 - frac(t)`` on plane ``floor(t)`` and
+    ``frac(t)`` on the next, so its expectation is the true depth. Unlike the regression of the
+    expected depth, it penalises a probability split between two surfaces (the expectation of a
+    foreground and a background mode lands between them) and rewards one sharp mode.
+
+    Shapes: prob (B, D, H', W') with H' >= H, W' >= W (softmax over D; padded levels are
+    cropped); target (B, H, W), 0 where unknown; depth_min/max (B,). Returns the mean over
+    valid pixels (0 when there are none).
+    """
+    h, w = target.shape[-2:]
+    prob = prob[:, :, :h, :w]
+    num = prob.shape[1]
+    lo, hi = depth_min[:, None, None].float(), depth_max[:, None, None].float()
+    valid = target > 0
+    if not valid.any():
+        return prob.new_zeros(())
+    safe = target.clamp(min=1e-9)
+    if inverse:
+        position = (1.0 / lo - 1.0 / safe) / (1.0 / lo - 1.0 / hi)
+    else:
+        position = (safe - lo) / (hi - lo)
+    index = (position * (num - 1)).clamp(0.0, num - 1)
+    below = index.floor().clamp(max=num - 2)  # the last plane: weight 1 on "below + 1"
+    upper = index - below
+    log_prob = torch.log(prob.float().clamp(min=1e-8))
+    low = log_prob.gather(1, below.long()[:, None])[:, 0]
+    high = log_prob.gather(1, below.long()[:, None] + 1)[:, 0]
+    nll = -((1.0 - upper) * low + upper * high)
+    return nll[valid].mean()
+
+
 def depth_metrics(pred: torch.Tensor, gt: torch.Tensor, depth_min: torch.Tensor,
                   depth_max: torch.Tensor) -> dict[str, float]:
     """AbsRel, share within 1% relative depth, share within 1% of the depth range.

@@ -58,6 +58,7 @@ def overfit_one_sample(
     seed: int = VALIDATION_SEED,
     torch_seed: int = 0,
     precision: str = "auto",
+    coarse_ce: float = 0.0,
 ) -> OverfitResult:
     """Train fresh weights (batch 1, Adam) on one sample of scene ``seed`` at ``size``.
 
@@ -74,7 +75,8 @@ def overfit_one_sample(
     batch = collate([make_sample(arrays, sample_cfg, np.random.default_rng(0), ref=0)], "cpu")
     cfg = TrainConfig(out_dir=Path(cache), cache_dir=Path(cache), levels=levels,
                       num_views=views, size=size, precision="fp32",
-                      network=network or NetworkConfig(), loss_units=loss_units)
+                      network=network or NetworkConfig(), loss_units=loss_units,
+                      coarse_ce=coarse_ce)
     if gt_tolerance is not None:
         cfg = replace(cfg, gt_tolerance=gt_tolerance)
     model = AACVPMVSNet(cfg.network).train()

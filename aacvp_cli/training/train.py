@@ -42,6 +42,7 @@ from aacvp_cli.training.losses import (
     depth_metrics,
     ground_truth_pyramid,
     multilevel_loss,
+    plane_classification_loss,
 )
 from aacvp_cli.training.photometric import self_supervised_loss
 
@@ -81,6 +82,10 @@ def run_batch(model: AACVPMVSNet, batch: dict, cfg: TrainConfig):
     loss, parts = multilevel_loss(
         out["depths"], gt, batch["depth_min"], batch["depth_max"], depth_cfg.coarse_planes,
         cfg.loss_units, out["hypotheses"], bool(depth_cfg.inverse_depth))
+    if cfg.coarse_ce > 0:
+        ce = plane_classification_loss(out["probs"][-1], gt[-1], batch["depth_min"],
+                                       batch["depth_max"], bool(depth_cfg.inverse_depth))
+        loss = loss + cfg.coarse_ce * ce
     return out, gt, loss, parts
 
 
@@ -205,7 +210,8 @@ class Trainer:
         photometric = real and self.cfg.photometric > 0
         # The photometric term needs each view's true brightness: no colour jitter then.
         sample_cfg = SampleConfig(self.cfg.num_views, self.cfg.size,
-                                  colour_jitter=not photometric)
+                                  colour_jitter=not photometric,
+                                  min_visible=self.cfg.min_visible)
         while len(samples) < self.cfg.batch_size:
             try:
                 samples.append(make_sample(self._draw_scene(real), sample_cfg, self.rng))

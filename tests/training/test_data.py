@@ -39,6 +39,20 @@ def test_sample_has_positive_range_and_sources(cached):
     assert sample["images"].min() >= 0 and sample["images"].max() <= 1
 
 
+def test_visibility_mask_drops_only_pixels_too_few_sources_see(cached):
+    rng_state = 3
+    full = make_sample(cached, SampleConfig(3, (64, 48), 1.25), np.random.default_rng(rng_state))
+    masked = {n: make_sample(cached, SampleConfig(3, (64, 48), 1.25, min_visible=n),
+                             np.random.default_rng(rng_state)) for n in (1, 2)}
+    known = full["depth"] > 0
+    one, two = masked[1]["depth"] > 0, masked[2]["depth"] > 0
+    # the same draw: images and cameras unchanged, kept depths untouched
+    assert torch.equal(full["images"], masked[1]["images"])
+    assert torch.equal(masked[1]["depth"][one], full["depth"][one])
+    assert bool((two <= one).all()) and bool((one <= known).all())
+    assert 0 < int(two.sum()) < int(one.sum()) < int(known.sum())
+
+
 def test_depth_pyramid_averages_consistent_blocks_and_drops_edges():
     depth = torch.ones(1, 4, 4)
     depth[:, :, 2:] = 2.0

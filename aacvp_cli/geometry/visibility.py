@@ -1,0 +1,55 @@
+"""Which sources see a reference pixel, from true depth maps (synthetic scenes).
+
+A reference pixel, lifted with its true depth and projected into a source, is seen there when
+it lands inside the image and the source's own true depth at that pixel is the same surface
+(within ``tolerance`` relative depth): otherwise something nearer hides it, or it is out of
+view. No plane sweep can find a pixel no source sees.
+
+Convention: COLMAP pixels (centres at ``u + 0.5``); a projection ``u`` falls in pixel
+``floor(u)``; depths are z-depths, 0 = unknown; poses are ``cam_from_world`` (4, 4).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from aacvp_cli.geometry.camera import transform, unproject, world_to_pixels
+
+#: Relative depth difference below which the source's surface is the reference's point.
+VISIBLE_TOLERANCE = 0.03
+
+
+def seen_by(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+            src_depth: np.ndarray, src_K: np.ndarray, src_cam_from_world: np.ndarray,
+            tolerance: float = VISIBLE_TOLERANCE) -> np.ndarray:
+    """(H, W) bool: the reference pixel's true surface point is visible in the source.
+
+    Shapes: depth (H, W) of the reference, K (3, 3); src_depth (Hs, Ws), src_K (3, 3).
+    Pixels without depth (0) are never seen.
+    """
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    uv = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], axis=1).astype(np.float64)
+    z_ref = depth.ravel().astype(np.float64)
+    world = transform(unproject(uv, z_ref, np.asarray(K, np.float64)),
+                      np.linalg.inv(cam_from_world))
+    pix, z = world_to_pixels(world, src_K, src_cam_from_world)
+    hs, ws = src_depth.shape
+    with np.errstate(invalid="ignore"):
+        inside = (z > 0) & (pix[:, 0] >= 0) & (pix[:, 1] >= 0) & (pix[:, 0] < ws) & (
+            pix[:, 1] < hs)
+    col = np.clip(np.floor(np.nan_to_num(pix[:, 0])), 0, ws - 1).astype(np.int64)
+    row = np.clip(np.floor(np.nan_to_num(pix[:, 1])), 0, hs - 1).astype(np.int64)
+    surface = src_depth[row, col].astype(np.float64)
+    seen = inside & (z_ref > 0) & (surface > 0) & (np.abs(surface - z) <= tolerance * z)
+    return seen.reshape(h, w)
+
+
+def visible_count(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                  sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                  tolerance: float = VISIBLE_TOLERANCE) -> np.ndarray:
+    """(H, W) int: how many of ``sources`` (each ``(depth, K, cam_from_world)``) see each pixel."""
+    count = np.zeros(depth.shape, dtype=np.int32)
+    for src_depth, src_K, src_pose in sources:
+        count += seen_by(depth, K, cam_from_world, src_depth, src_K, src_pose, tolerance)
+    return count

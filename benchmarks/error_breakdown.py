@@ -1,0 +1,119 @@
+"""Where the depth error of synthetic scenes comes from: AbsRel split by visibility, depth and
+distance to a depth edge.
+
+For each (RUN, SCENES) pair (``eval_weights.py``'s folders: RUN holds one run folder per scene,
+SCENES the ``aacvp synth`` projects with ``gt_depth/``): every reference of each scene's
+``views.json``, its depth map against the ground truth, pixel by pixel, pooled over scenes.
+
+- visible in N sources: the reference pixel, lifted with its true depth and projected into
+  each source the run used, lands on that source's true surface (within 3 % of its depth):
+  0 means no source sees it, so no plane sweep can find it;
+- depth position: where the true depth sits in the reference's depth range, in inverse depth
+  (0 = near end, 1 = far end), as the coarse planes are placed;
+- distance to a depth edge: pixels to the nearest jump of more than 10 % in true depth.
+
+"contribution" is the share of the total absolute relative error from those pixels.
+
+    python benchmarks/error_breakdown.py RUN SCENES [RUN SCENES ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from aacvp_cli.evaluation.maps import read_depth
+from aacvp_cli.geometry.visibility import visible_count
+
+EDGE_JUMP = 0.10
+
+
+def _camera(image: pycolmap.Image, rec: pycolmap.Reconstruction):
+    pose = np.eye(4)
+    pose[:3] = image.cam_from_world().matrix()
+    return rec.cameras[image.camera_id].calibration_matrix(), pose
+
+
+def edge_distance(gt: np.ndarray) -> np.ndarray:
+    """(H, W) distance in pixels to the nearest true-depth jump of more than ``EDGE_JUMP``."""
+    log_depth = np.log(np.maximum(gt, 1e-9)).astype(np.float32)
+    jump = np.zeros(gt.shape, dtype=bool)
+    jump[:, 1:] |= np.abs(np.diff(log_depth, axis=1)) > np.log1p(EDGE_JUMP)
+    jump[1:, :] |= np.abs(np.diff(log_depth, axis=0)) > np.log1p(EDGE_JUMP)
+    return cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 3)
+
+
+def collect(run: Path, scenes: Path) -> dict[str, np.ndarray]:
+    """Per pixel with truth and prediction: rel (relative error), visible, position, edge."""
+    parts: dict[str, list[np.ndarray]] = {"rel": [], "visible": [], "position": [], "edge": []}
+    for scene in sorted(p for p in scenes.glob("scene_*") if (run / p.name).is_dir()):
+        views = json.loads((run / scene.name / "views.json").read_text())
+        rec = pycolmap.Reconstruction(str(scene / "sparse" / "0"))
+        by_name = {im.name: im for im in rec.images.values()}
+        truth = {name: read_depth(scene / "gt_depth" / f"{name}.pfm") for name in by_name}
+        for ref in views["references"]:
+            name = ref["name"]
+            pred_file = run / scene.name / "depth" / f"{name}.pfm"
+            if not pred_file.is_file():
+                continue
+            gt, pred = truth[name], read_depth(pred_file)
+            if pred.shape != gt.shape:
+                raise SystemExit(f"{pred_file}: {pred.shape} vs truth {gt.shape}: run the "
+                                 "synthetic scenes at full size")
+            K, T = _camera(by_name[name], rec)
+            sources = [(truth[s["name"]], *_camera(by_name[s["name"]], rec))
+                       for s in ref["sources"]]
+            lo, hi = ref["depth_range"]
+            ok = (gt > 0) & (pred > 0)
+            safe = np.maximum(gt, 1e-9)
+            parts["rel"].append((np.abs(pred - gt) / safe)[ok])
+            parts["visible"].append(visible_count(gt, K, T, sources)[ok])
+            parts["position"].append(((1 / lo - 1 / safe) / (1 / lo - 1 / hi))[ok])
+            parts["edge"].append(edge_distance(gt)[ok])
+    if not parts["rel"]:
+        raise SystemExit(f"no depth maps of {scenes} under {run}")
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def table(title: str, rel: np.ndarray, bins: list[tuple[str, np.ndarray]]) -> None:
+    print(f"\n| {title} | share of pixels | AbsRel | within 1 % | contribution |")
+    print("|---|---:|---:|---:|---:|")
+    for label, mask in bins:
+        if mask.any():
+            print(f"| {label} | {mask.mean():.3f} | {rel[mask].mean():.3f} | "
+                  f"{(rel[mask] < 0.01).mean():.3f} | {rel[mask].sum() / rel.sum():.3f} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("pairs", nargs="+", type=Path, help="RUN SCENES [RUN SCENES ...]")
+    args = parser.parse_args()
+    if len(args.pairs) % 2:
+        parser.error("give RUN SCENES pairs")
+    for run, scenes in zip(args.pairs[::2], args.pairs[1::2], strict=True):
+        d = collect(run, scenes)
+        rel = d["rel"]
+        print(f"\n### {run} ({len(rel):,} pixels): AbsRel {rel.mean():.3f}, within 1 % "
+              f"{(rel < 0.01).mean():.3f}")
+        most = int(d["visible"].max())
+        table("visible in", rel,
+              [(f"{n} sources", d["visible"] == n) for n in range(most + 1)])
+        pos = d["position"]
+        table("depth position (inverse depth, 0 = near)", rel,
+              _ranges(pos, [-np.inf, 0.2, 0.4, 0.6, 0.8, np.inf]))
+        table("pixels to a depth edge", rel,
+              _ranges(d["edge"], [0, 2, 4, 8, 16, 32, np.inf]))
+
+
+def _ranges(values: np.ndarray, edges: list[float]) -> list[tuple[str, np.ndarray]]:
+    return [(f"{a:g} to {b:g}", (values >= a) & (values < b))
+            for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+if __name__ == "__main__":
+    main()
