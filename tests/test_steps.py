@@ -7,11 +7,13 @@ module, so a step that writes into the run folder gets a copy.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+import torch
 
 from aacvp_cli import pipeline
 from aacvp_cli.config import ColmapExportConfig, FusionConfig, MvsnetExportConfig, SynthConfig
@@ -113,6 +115,9 @@ def test_run_training_checks_init_then_trains_inside_its_progress(tmp_path, monk
     (tmp_path / "run").mkdir()
     config = TrainConfig(out_dir=tmp_path / "run", cache_dir=tmp_path / "cache", device="auto")
     result = run_training(config, resume=True, progress=bars)
-    assert seen["device"] in ("cpu", "cuda") and seen["resume"] is True
+    assert seen["device"] in ("cpu", "cuda", "mps") and seen["resume"] is True
     assert bars.entered == ["training"] and bars.calls == [({"iteration": 1},)]
     assert result.best == tmp_path / "run" / "best.pt" and result.curve.is_file()
+    if not torch.cuda.is_available():  # an unavailable device: one clear sentence, no training
+        with pytest.raises(InputError, match="no CUDA GPU"):
+            run_training(dataclasses.replace(config, device="cuda"), progress=bars)

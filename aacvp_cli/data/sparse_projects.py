@@ -81,14 +81,15 @@ def sparse_project_arrays(project: Path, cache: Path, size: tuple[int, int],
                           upscale: float = 2.0, images: Path | None = None,
                           held_out: np.ndarray | None = None,
                           min_track: int = MIN_TRACK, max_error: float = MAX_ERROR_PX,
-                          run_dir: Path | None = None) -> dict:
+                          run_dir: Path | None = None, scene=None) -> dict:
     """The cache arrays of a COLMAP project with sparse-point depth (see the module).
 
     ``size``: (W, H) of the training samples; ``held_out``: (N,) bool over the scene's points
     (``scene.points`` order) never written into ``depths``; the reliable ones go to
     ``held_out_depths`` (V, H, W) instead, for validation. Undistorted images (non-pinhole
     cameras) go under ``run_dir`` (a run folder that has them already, so they are not made
-    twice), else under ``cache/undistorted/<project name>``.
+    twice), else under ``cache/undistorted/<project name>``. ``scene``: the project already
+    loaded with ``load_scene(project, images=images, out_dir=run_dir)`` (not loaded again).
     """
     from aacvp_cli.scene.colmap import load_scene, read_reconstruction
     from aacvp_cli.scene.views import scene_score_matrix
@@ -96,7 +97,8 @@ def sparse_project_arrays(project: Path, cache: Path, size: tuple[int, int],
     project = Path(project)
     if run_dir is None:
         run_dir = Path(cache) / "undistorted" / project.resolve().name
-    scene = load_scene(project, images=images, out_dir=run_dir)
+    if scene is None:
+        scene = load_scene(project, images=images, out_dir=run_dir)
     if len(scene.views) < 3:
         raise InputError(f"{project} has {len(scene.views)} registered images; training on a "
                          "project needs at least 3.")

@@ -130,7 +130,7 @@ def prepare_project(project: Path, work: Path, cfg: AdaptConfig,
     of held-out points (InputError when the project is too small to hold any out)."""
     from aacvp_cli.scene.colmap import load_scene
 
-    scene = load_scene(project, images=images, out_dir=work, check_images=False)
+    scene = load_scene(project, images=images, out_dir=work)  # loaded once, for both steps
     held = held_out_split(len(scene.points), cfg.held_out, cfg.seed)
     if len(scene.views) < cfg.views:
         raise InputError(f"{project} has {len(scene.views)} registered images; adapt needs at "
@@ -145,7 +145,7 @@ def prepare_project(project: Path, work: Path, cfg: AdaptConfig,
             f"--held-out {cfg.held_out:g} sets aside {int(held.sum())}, too few to hold out "
             f"{MIN_HELD_OUT} points for validation; {hint}.")
     arrays = sparse_project_arrays(project, work, cfg.size, images=images, held_out=held,
-                                   run_dir=work)
+                                   run_dir=work, scene=scene)
     refs = _validation_refs(arrays)
     if not refs:
         raise InputError(f"{project}: no image sees enough held-out points to validate.")

@@ -93,20 +93,22 @@ def run_training(
     """Train (or with ``resume`` continue) as ``config`` says, on the synthetic scenes and
     ``data``; then draw ``OUT/loss_curve.png`` from ``OUT/train_log.csv``.
 
-    ``config.device`` may be ``auto`` (CUDA when there is one); ``threads``: torch CPU threads
-    (None or 0: torch's default). ``InputError`` when ``config.init_weights`` is not a file or
-    ``data`` is unusable (:func:`add_real_data`, whose ``status`` and ``on_note`` these are).
+    ``config.device`` may be ``auto`` (as ``resolve_device``: CUDA, else MPS, else CPU);
+    ``threads``: torch CPU threads (None or 0: torch's default). ``InputError`` when
+    ``config.init_weights`` is not a file, the device is unavailable or ``data`` is unusable
+    (:func:`add_real_data`, whose ``status`` and ``on_note`` these are).
     ``progress("training")`` is held while training and yields ``on_step(info)`` (see
     ``training.train.train``).
     """
     import torch
 
+    from aacvp_cli.inference.engine import resolve_device
     from aacvp_cli.training.curve import plot_curve
     from aacvp_cli.training.train import train
 
-    if config.device == "auto":
-        config = dataclasses.replace(config,
-                                     device="cuda" if torch.cuda.is_available() else "cpu")
+    # the rule of every command: auto is CUDA, else MPS, else CPU; an unavailable explicit
+    # device is an InputError here, not a traceback from the first step
+    config = dataclasses.replace(config, device=str(resolve_device(config.device)))
     if threads:
         torch.set_num_threads(threads)
     init = config.init_weights
