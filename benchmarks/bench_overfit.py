@@ -31,6 +31,7 @@ ROWS = [
     ("  ... with linear planes", dict(network=NetworkConfig(coarse_spacing="depth"))),
     ("  ... with shared norms", dict(network=NetworkConfig(level_norms=False))),
     ("  ... plus the coarse planes' cross-entropy (weight 1)", dict(coarse_ce=1.0)),
+    ("  ... ground truth only where a source sees the pixel", dict(min_visible=1)),
 ]
 
 

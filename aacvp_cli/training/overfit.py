@@ -59,6 +59,7 @@ def overfit_one_sample(
     torch_seed: int = 0,
     precision: str = "auto",
     coarse_ce: float = 0.0,
+    min_visible: int = 0,
 ) -> OverfitResult:
     """Train fresh weights (batch 1, Adam) on one sample of scene ``seed`` at ``size``.
 
@@ -71,7 +72,7 @@ def overfit_one_sample(
     torch.manual_seed(torch_seed)
     arrays = load_scene_arrays(cache_scene(Path(cache), seed, 8, size))
     sample_cfg = SampleConfig(views, size, scale_jitter=1.0, colour_jitter=False,
-                              source_pool=views - 1)
+                              source_pool=views - 1, min_visible=min_visible)
     batch = collate([make_sample(arrays, sample_cfg, np.random.default_rng(0), ref=0)], "cpu")
     cfg = TrainConfig(out_dir=Path(cache), cache_dir=Path(cache), levels=levels,
                       num_views=views, size=size, precision="fp32",
