@@ -81,8 +81,9 @@ def train_command(
         "spacing), relative (percent of depth) or range (the old linear coarse spacing).")
     ] = TRAIN.loss_units,
     min_visible: Annotated[int, typer.Option(
-        "--min-visible", min=0, help="Supervise synthetic pixels only where at least this many "
-        "of the sample's sources see them (0: every pixel with depth).")] = TRAIN.min_visible,
+        "--min-visible", min=0, help="Supervise dense ground truth (synthetic scenes, --gt-depth, "
+        "--mvsnet) only where at least this many of the sample's sources see the pixel; sparse "
+        "points are kept (0: every pixel with depth).")] = TRAIN.min_visible,
     coarse_ce: Annotated[float, typer.Option(
         "--coarse-ce", min=0.0, help="Weight of the cross-entropy of the coarse planes' "
         "probabilities against the true depth's plane, added to the depth loss (0: off).")

@@ -83,7 +83,8 @@ class SampleConfig:
     colour_jitter: bool = True
     source_pool: int = 4
     #: Ground truth only where at least this many of the sample's sources see the pixel
-    #: (geometry/visibility.py; 0: everywhere). Synthetic scenes only: sparse depth is kept.
+    #: (geometry/visibility.py, from every view's dense depth; 0: everywhere). Sparse depth
+    #: (real projects' points) is kept as it is.
     min_visible: int = 0
 
 

@@ -48,7 +48,7 @@ class TrainConfig:
     smoothness: float = 1e-3  # weight of edge-aware smoothness with the photometric loss
     loss_units: str = "planes"  # see training.losses
     gt_tolerance: float = GT_BLOCK_TOLERANCE  # coarse ground truth: 2x2 blocks within this
-    min_visible: int = 0  # supervise only pixels that many sources see (synthetic; 0: all)
+    min_visible: int = 0  # dense ground truth only where that many sources see it (0: all)
     coarse_ce: float = 0.0  # weight of the coarse planes' cross-entropy (losses.py; 0: off)
 
     def __post_init__(self):
