@@ -1,0 +1,41 @@
+"""``aacvp train`` through the CLI: options reach the run's config; input errors are one line."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from tests.cli.helpers import assert_input_error, run
+
+
+def test_recipe_options_reach_the_training_config(tmp_path, monkeypatch):
+    from aacvp_cli.training import train as train_module
+
+    seen = {}
+
+    def fake_train(cfg, resume=False, on_step=None, min_scenes=8):
+        seen["cfg"] = cfg
+        (Path(cfg.out_dir)).mkdir(parents=True, exist_ok=True)
+        (Path(cfg.out_dir) / "train_log.csv").write_text(
+            "iteration,kind,loss,lr,seconds,abs_rel,within_1pct,scenes\n1,train,1.0,0.001,0.5,,,1\n")
+        return Path(cfg.out_dir) / "best.pt"
+
+    monkeypatch.setattr(train_module, "train", fake_train)
+    result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
+                 "--coarse-ce", "0.5", "--min-visible", "2", "--device", "cpu")
+    assert result.exit_code == 0, result.output
+    cfg = seen["cfg"]
+    assert cfg.coarse_ce == 0.5 and cfg.min_visible == 2 and cfg.device == "cpu"
+
+
+def test_negative_weights_are_refused(tmp_path):
+    result = run("train", "--out", tmp_path / "run", "--coarse-ce", "-1")
+    assert result.exit_code == 2
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_an_unavailable_device_is_one_sentence(tmp_path):
+    result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
+                 "--device", "cuda")
+    assert_input_error(result, "no CUDA GPU")
+    assert not (tmp_path / "run" / "train_config.json").exists()
