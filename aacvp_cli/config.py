@@ -14,7 +14,9 @@ class NetworkConfig:
     coarse_spacing: how the coarse planes were placed in training (``inverse``: uniform in
     1/depth, ``depth``: uniform in depth), used again at inference; level_norms: the 3D U-Net
     keeps one set of BatchNorm statistics for the coarse plane sweep and one for the residual
-    levels (their volumes differ: 48 planes over the range against 8 planes of one pixel).
+    levels (their volumes differ: 48 planes over the range against 8 planes of one pixel);
+    source_weights: the cost volume weights each source per pixel by a small learned network
+    (``network/source_weights.py``) instead of the paper's plain mean.
     Checkpoints written before these two fields existed read as :data:`LEGACY_NETWORK`.
     """
 
@@ -24,11 +26,14 @@ class NetworkConfig:
     cost_mode: str = "gwc"
     coarse_spacing: str = "inverse"
     level_norms: bool = True
+    source_weights: bool = False
 
     def __post_init__(self):
         if self.coarse_spacing not in ("inverse", "depth"):
             raise ValueError(f"coarse_spacing must be 'inverse' or 'depth', "
                              f"not {self.coarse_spacing!r}")
+        if self.source_weights and self.cost_mode != "gwc":
+            raise ValueError("source weights need the gwc cost volume")
 
     def to_dict(self) -> dict:
         return asdict(self)

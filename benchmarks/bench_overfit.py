@@ -32,6 +32,7 @@ ROWS = [
     ("  ... with shared norms", dict(network=NetworkConfig(level_norms=False))),
     ("  ... plus the coarse planes' cross-entropy (weight 1)", dict(coarse_ce=1.0)),
     ("  ... ground truth only where a source sees the pixel", dict(min_visible=1)),
+    ("  ... learned per-pixel source weights", dict(network=NetworkConfig(source_weights=True))),
 ]
 
 

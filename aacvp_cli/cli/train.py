@@ -95,6 +95,10 @@ def train_command(
     level_norms: Annotated[bool, typer.Option(
         "--level-norms/--shared-norms", help="Separate BatchNorm statistics for the coarse "
         "sweep and the residual levels.")] = TRAIN.network.level_norms,
+    source_weights: Annotated[bool, typer.Option(
+        "--source-weights/--mean-sources", help="Weight each source per pixel in the cost "
+        "volume by a small learned network (starts as the plain mean when --init has none).")
+    ] = TRAIN.network.source_weights,
     keep_checkpoints: Annotated[bool, typer.Option(
         "--keep-checkpoints", help="Keep every validated checkpoint (iter_NNNNNN.pt).")
     ] = TRAIN.keep_checkpoints,
@@ -116,7 +120,7 @@ def train_command(
         coarse_ce=coarse_ce, min_visible=min_visible,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
-        network=_network(coarse_spacing, level_norms),
+        network=_network(coarse_spacing, level_norms, source_weights),
     )
     data = RealData(tuple(project or ()), gt_depth, gt_scale, mvsnet)
     result = run_training(cfg, data, resume, threads, progress=lambda stage: _bar(iterations),
@@ -139,11 +143,12 @@ def _bar(iterations: int) -> Iterator:
         yield on_step
 
 
-def _network(coarse_spacing: str, level_norms: bool):
+def _network(coarse_spacing: str, level_norms: bool, source_weights: bool):
     from aacvp_cli.config import NetworkConfig
 
     try:
-        return NetworkConfig(coarse_spacing=coarse_spacing, level_norms=level_norms)
+        return NetworkConfig(coarse_spacing=coarse_spacing, level_norms=level_norms,
+                             source_weights=source_weights)
     except ValueError as exc:
         raise InputError(f"--coarse-spacing: {exc}.") from None
 

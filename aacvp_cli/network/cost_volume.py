@@ -8,6 +8,7 @@ import torch
 
 from aacvp_cli.geometry.warping import warp_features
 from aacvp_cli.network import cpu_kernels
+from aacvp_cli.network.source_weights import SourceWeighting
 
 
 def group_correlation(
@@ -35,6 +36,7 @@ def build_cost_volume(
     groups: int = 4,
     mode: str = "gwc",
     offset: tuple[int, int] = (0, 0),
+    source_weighting: SourceWeighting | None = None,
 ) -> torch.Tensor:
     """The aggregated cost volume of one level (one source warped at a time, to bound memory).
 
@@ -43,13 +45,18 @@ def build_cost_volume(
     ``gwc``: (B, G, D, H, W) averaged over the sources that see each sample (0 where none does);
     ``variance``: (B, C, D, H, W) variance over the reference and the sources that see it.
 
+    ``source_weighting`` (``gwc`` only): the mean is weighted per source and reference pixel by
+    ``exp`` of the module's logit (``source_weights.py``); without it, every source counts once.
+
     Convention: pixel-centre; ``offset`` is the tile's top-left pixel in the reference image.
     Without autograd on the CPU, ``gwc`` goes through the fused kernel of ``cpu_kernels``
     where it is built (same values up to float rounding, ``channels_last_3d`` memory).
     """
     if mode == "gwc" and cpu_kernels.gwc_applicable(ref_features, src_features, groups):
         return cpu_kernels.gwc_volume(ref_features, src_features, K_ref, K_src, src_from_ref,
-                                      depth, groups, offset)
+                                      depth, groups, offset, source_weighting)
+    if source_weighting is not None and mode != "gwc":
+        raise ValueError("source weighting needs the gwc cost volume")
     total, count, square = None, None, None
     inplace = not torch.is_grad_enabled()  # accumulate in place: no autograd to keep inputs for
     for feat, k_src, pose in zip(src_features, K_src, src_from_ref, strict=True):
@@ -58,6 +65,10 @@ def build_cost_volume(
         if mode == "gwc":
             term = group_correlation(ref_features, warped, groups, inplace)
             term = term.mul_(mask) if inplace else term * mask
+            if source_weighting is not None:
+                weight = source_weighting(term, mask[:, 0]).exp()  # (B, 1, 1, H, W)
+                term = term.mul_(weight) if inplace else term * weight
+                mask = mask * weight
         elif mode == "variance":
             term = warped * mask
             sq = warped.square() * mask
@@ -72,8 +83,9 @@ def build_cost_volume(
         else:
             total, count = total + term, count + mask
         del warped
-    if mode == "gwc":
-        return total.div_(count.clamp_(min=1.0)) if inplace else total / count.clamp(min=1.0)
+    if mode == "gwc":  # 0 where no source sees the sample (the weights are positive)
+        count = torch.where(count > 0, count, torch.ones_like(count))
+        return total.div_(count) if inplace else total / count
     ref = ref_features.unsqueeze(2)
     n = count + 1.0
     mean = (total + ref) / n

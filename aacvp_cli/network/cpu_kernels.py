@@ -105,6 +105,7 @@ def gwc_volume(
     depth: torch.Tensor,
     groups: int,
     offset: tuple[int, int] = (0, 0),
+    source_weighting=None,
 ) -> torch.Tensor:
     """Group-wise correlation averaged over the sources that see each sample (0 where none).
 
@@ -112,6 +113,8 @@ def gwc_volume(
     K_ref (B, 3, 3); K_src S x (B, 3, 3); src_from_ref S x (B, 4, 4); depth (B, D, H, W) ->
     (B, G, D, H, W) float32 in ``channels_last_3d`` memory.
     Convention: pixel-centre; ``offset`` is the tile's top-left pixel.
+    ``source_weighting`` (a ``SourceWeighting``): each source's correlation is made on its own
+    and weighted per reference pixel, as ``cost_volume.build_cost_volume`` does.
     """
     kernel = load_kernel()
     b, _, h, w = ref_features.shape
@@ -122,10 +125,17 @@ def gwc_volume(
     count = depth.new_zeros(b, d, h, w)
     for feat, k_src, pose in zip(src_features, K_src, src_from_ref, strict=True):
         rot, trans = relative_projection(K_ref.float(), k_src.float(), pose.float())
+        into = (total, count) if source_weighting is None else (torch.zeros_like(total),
+                                                                 torch.zeros_like(count))
         kernel.gwc_accumulate(ref, feat.permute(0, 2, 3, 1).contiguous(), rot.contiguous(),
-                              trans[..., 0].contiguous(), depth, total, count,
+                              trans[..., 0].contiguous(), depth, *into,
                               int(offset[0]), int(offset[1]))
-    total.div_(count.clamp_(min=1.0)[..., None])
+        if source_weighting is not None:
+            term, mask = into
+            weight = source_weighting(term.permute(0, 4, 1, 2, 3), mask).exp()[:, 0]  # B,1,H,W
+            total.add_(term.mul_(weight[..., None]))
+            count.add_(mask.mul_(weight))
+    total.div_(torch.where(count > 0, count, torch.ones_like(count))[..., None])
     return total.permute(0, 4, 1, 2, 3)  # (B, G, D, H, W), channels_last_3d strides
 
 

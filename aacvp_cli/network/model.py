@@ -28,6 +28,7 @@ from aacvp_cli.network.pyramid import (
     pad_to_multiple,
 )
 from aacvp_cli.network.regularization import CostRegularizer, tied_copy
+from aacvp_cli.network.source_weights import SourceWeighting
 
 # Without autograd, images larger than this many pixels are run through the feature extractor
 # in overlapping row chunks (same result, bounded memory: about 270 MB of activations).
@@ -89,6 +90,8 @@ class AACVPMVSNet(nn.Module):
         self.regularizer = CostRegularizer(channels)
         if self.config.level_norms:  # the same convolutions, BatchNorm of its own
             self.residual_regularizer = tied_copy(self.regularizer)
+        self.source_weighting = (SourceWeighting(self.config.groups)
+                                 if self.config.source_weights else None)
         self.amp_dtype: torch.dtype | None = None  # e.g. torch.bfloat16 for fast CPU inference
         # Inference-only knobs (see network/fast_inference.py); not weights, not in the state dict.
         self.channels_last = False  # NHWC features, NDHWC cost volumes
@@ -131,6 +134,7 @@ class AACVPMVSNet(nn.Module):
         volume = build_cost_volume(
             inputs.ref, inputs.srcs, inputs.K_ref, inputs.K_srcs, inputs.src_from_ref,
             hypotheses, self.config.groups, self.config.cost_mode, inputs.offset,
+            self.source_weighting,
         )
         if getattr(self, "channels_last", False):
             volume = volume.contiguous(memory_format=torch.channels_last_3d)

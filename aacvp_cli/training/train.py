@@ -138,11 +138,14 @@ class Trainer:
 
         The weights may come from a network that differs only in ``coarse_spacing`` or
         ``level_norms`` (a file of the paper's layout): the residual levels' BatchNorm then
-        starts as a copy of the shared one.
+        starts as a copy of the shared one; a file without ``source_weights`` can start a run
+        with them (their zero last layer makes the same plain mean at first).
         """
         payload = read_checkpoint(path)
         model = model_from_payload(payload, path, self.cfg.network)
         recipe = {key: getattr(self.cfg.network, key) for key in LEGACY_NETWORK}
+        if not model.config.source_weights:  # a plain mean is where source weights start
+            recipe["source_weights"] = self.cfg.network.source_weights
         if dataclasses.replace(model.config, **recipe) != self.cfg.network:
             raise InputError(f"--init {path} was trained with network {model.config.to_dict()}, "
                              "not the one this run trains; it cannot start this run.")
@@ -150,6 +153,10 @@ class Trainer:
         if self.cfg.network.level_norms and not model.config.level_norms:
             state.update({"residual_" + k: v for k, v in state.items()
                           if k.startswith("regularizer.")})
+        if self.cfg.network.source_weights and not model.config.source_weights:
+            # the new weighting keeps its zero last layer: the plain mean the file was made with
+            state.update({k: v for k, v in self.model.state_dict().items()
+                          if k.startswith("source_weighting.")})
         self.model.load_state_dict(state)
         self.init_iterations = int(payload.get("iteration") or 0) + int(
             payload.get("init_iterations") or 0)

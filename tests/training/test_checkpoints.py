@@ -167,3 +167,23 @@ def test_generator_fills_both_families_of_scenes(tmp_path):
     names = sorted(p.name for p in cfg.cache_dir.glob("*.npz"))
     assert names == ["object_000000.npz", "object_000001.npz", "scene_000000.npz"]
     assert start_generator(cfg) is None, "nothing left to generate"
+
+
+def test_init_without_source_weights_starts_a_source_weight_run_as_the_plain_mean(tmp_path):
+    torch.manual_seed(0)
+    path = tmp_path / "mean.pt"
+    plain = AACVPMVSNet(NetworkConfig())
+    save_checkpoint(path, plain)
+    cfg = TrainConfig(out_dir=tmp_path, cache_dir=tmp_path, init_weights=path,
+                      network=NetworkConfig(source_weights=True))
+    model = Trainer(cfg).model
+    state = model.state_dict()
+    for key, value in plain.state_dict().items():
+        assert torch.equal(state[key], value), key
+    last = model.source_weighting.net[-1]
+    assert not last.weight.any() and not last.bias.any()  # exp(0): every source counts once
+    # ... but a file with source weights does not start a run without them
+    save_checkpoint(tmp_path / "weighted.pt", model)
+    cfg = TrainConfig(out_dir=tmp_path, cache_dir=tmp_path, init_weights=tmp_path / "weighted.pt")
+    with pytest.raises(InputError, match="cannot start this run"):
+        Trainer(cfg)
