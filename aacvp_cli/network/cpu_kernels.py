@@ -123,18 +123,20 @@ def gwc_volume(
     depth = depth.float().contiguous()
     total = depth.new_zeros(b, d, h, w, groups)  # NDHWC: the U-Net's channels-last layout
     count = depth.new_zeros(b, d, h, w)
+    # with weights: each source alone, into two buffers reused across the sources
+    alone = None if source_weighting is None else (torch.empty_like(total),
+                                                   torch.empty_like(count))
     for feat, k_src, pose in zip(src_features, K_src, src_from_ref, strict=True):
         rot, trans = relative_projection(K_ref.float(), k_src.float(), pose.float())
-        into = (total, count) if source_weighting is None else (torch.zeros_like(total),
-                                                                 torch.zeros_like(count))
+        into = (total, count) if alone is None else (alone[0].zero_(), alone[1].zero_())
         kernel.gwc_accumulate(ref, feat.permute(0, 2, 3, 1).contiguous(), rot.contiguous(),
                               trans[..., 0].contiguous(), depth, *into,
                               int(offset[0]), int(offset[1]))
-        if source_weighting is not None:
-            term, mask = into
+        if alone is not None:
+            term, mask = alone
             weight = source_weighting(term.permute(0, 4, 1, 2, 3), mask).exp()[:, 0]  # B,1,H,W
-            total.add_(term.mul_(weight[..., None]))
-            count.add_(mask.mul_(weight))
+            total.addcmul_(term, weight[..., None])
+            count.addcmul_(mask, weight)
     total.div_(torch.where(count > 0, count, torch.ones_like(count))[..., None])
     return total.permute(0, 4, 1, 2, 3)  # (B, G, D, H, W), channels_last_3d strides
 
