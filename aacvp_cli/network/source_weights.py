@@ -51,7 +51,8 @@ def peak_features(correlation: torch.Tensor, mask: torch.Tensor) -> torch.Tensor
     without autograd): the same values as reductions over the whole volume, 2-4x faster.
     """
     valid = mask.float()
-    count = valid.sum(1).clamp(min=1.0)[:, None]  # (B, 1, H, W)
+    seen = valid.sum(1, keepdim=True)  # (B, 1, H, W): planes inside the source
+    count = seen.clamp(min=1.0)
     inplace = not torch.is_grad_enabled()
     total = square = peak = None
     for d in range(correlation.shape[2]):
@@ -69,4 +70,4 @@ def peak_features(correlation: torch.Tensor, mask: torch.Tensor) -> torch.Tensor
     rms = (square / count + 1e-12).sqrt()  # finite gradient where the ray is all zero
     peak = torch.where(torch.isfinite(peak), peak, mean)
     prominence = (peak - mean) / rms  # in [0, sqrt(D)); 0 on a flat ray
-    return torch.cat([prominence, valid.mean(1, keepdim=True)], dim=1)
+    return torch.cat([prominence, seen / correlation.shape[2]], dim=1)
