@@ -65,9 +65,14 @@ def train_command(
     project: Annotated[list[Path] | None, typer.Option(
         "--project", help="Also train on this COLMAP project (repeatable): supervised by its "
         "sparse points, or by dense depth with --gt-depth.")] = None,
+    pseudo_labels: Annotated[list[Path] | None, typer.Option(
+        "--pseudo-labels", help="A run folder per --project (same order) whose filtered/ depth "
+        "(aacvp fuse --filtered-depth) supervises that project instead of its sparse points.")
+    ] = None,
     real_share: Annotated[float, typer.Option(
         "--real-share", min=0.0, max=1.0,
-        help="Share of batches drawn from the sparse --project projects.")] = 0.25,
+        help="Share of batches drawn from the --project projects (sparse points or "
+        "pseudo-labels).")] = 0.25,
     photometric: PhotometricOpt = TRAIN.photometric,
     gt_depth: Annotated[Path | None, typer.Option(
         "--gt-depth", help="Ground-truth depth folder of a single --project (PFM or 16-bit "
@@ -122,7 +127,8 @@ def train_command(
         photometric=photometric,
         network=_network(coarse_spacing, level_norms, source_weights),
     )
-    data = RealData(tuple(project or ()), gt_depth, gt_scale, mvsnet)
+    data = RealData(tuple(project or ()), tuple(pseudo_labels or ()), gt_depth, gt_scale,
+                    mvsnet)
     result = run_training(cfg, data, resume, threads, progress=lambda stage: _bar(iterations),
                           status=console.status, on_note=console.print)
     console.print(f"best checkpoint: {result.best}\nloss curve: {result.curve}")

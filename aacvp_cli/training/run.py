@@ -23,10 +23,13 @@ class RealData:
     projects: COLMAP projects, supervised by their sparse points; or exactly one project with
     ``gt_depth``, its ground-truth depth folder (PFM or 16-bit PNG in ``gt_scale`` units per
     metre; None: ``depth_scale.json``), then sampled like a synthetic scene; mvsnet: an
-    MVSNet/DTU/BlendedMVS scan (with ``pair.txt``) or a folder of them.
+    MVSNet/DTU/BlendedMVS scan (with ``pair.txt``) or a folder of them. ``pseudo_labels``: one
+    run folder per project (same order) whose ``filtered/`` depth (``aacvp fuse
+    --filtered-depth``) supervises that project densely instead of its sparse points.
     """
 
     projects: tuple[Path, ...] = ()
+    pseudo_labels: tuple[Path, ...] = ()
     gt_depth: Path | None = None
     gt_scale: float | None = None
     mvsnet: Path | None = None
@@ -46,10 +49,11 @@ def add_real_data(cache: Path, size: tuple[int, int], data: RealData,
     """Convert ``data`` into the training cache ``cache`` at ``size`` (once).
 
     ``status(text)`` is held around each slow conversion; ``on_note(text)`` gets one line per
-    source added. ``InputError`` for a ``gt_depth`` without exactly one project or an
-    ``mvsnet`` path that holds no scan.
+    source added. ``InputError`` for a ``gt_depth`` without exactly one project, pseudo-label
+    runs that do not pair with the projects, or an ``mvsnet`` path that holds no scan.
     """
     from aacvp_cli.data.project_arrays import colmap_project_to_cache, mvsnet_scan_to_cache
+    from aacvp_cli.data.pseudo_labels import pseudo_project_to_cache
     from aacvp_cli.data.sparse_projects import sparse_project_to_cache
     from aacvp_cli.training.train import real_cache
 
@@ -61,7 +65,18 @@ def add_real_data(cache: Path, size: tuple[int, int], data: RealData,
         path = colmap_project_to_cache(projects[0], data.gt_depth, cache, size, data.gt_scale)
         note(f"training also on {projects[0]} ({path.name})")
         projects = []
-    for project in projects:
+    labels = list(data.pseudo_labels)
+    if labels and (len(labels) != len(projects) or data.gt_depth is not None):
+        raise InputError(f"--pseudo-labels pairs with --project: {len(labels)} runs for "
+                         f"{len(projects)} projects.")
+    for n, project in enumerate(projects):
+        if labels:
+            with nullcontext() if status is None else status(
+                    f"reading the pseudo-labels of {project} from {labels[n]}"):
+                path = pseudo_project_to_cache(project, labels[n], real_cache(cache), size)
+            note(f"training also on {project}, supervised by the fused depth of {labels[n]} "
+                 f"({path.name})")
+            continue
         with nullcontext() if status is None else status(
                 f"reading the sparse points of {project}"):
             path = sparse_project_to_cache(project, real_cache(cache), size)

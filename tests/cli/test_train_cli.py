@@ -41,3 +41,10 @@ def test_an_unavailable_device_is_one_sentence(tmp_path):
                  "--device", "cuda")
     assert_input_error(result, "no CUDA GPU")
     assert not (tmp_path / "run" / "train_config.json").exists()
+
+
+def test_pseudo_labels_without_their_projects_are_one_sentence(tmp_path):
+    result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
+                 "--device", "cpu", "--project", tmp_path / "a", "--pseudo-labels",
+                 tmp_path / "r1", "--pseudo-labels", tmp_path / "r2")
+    assert_input_error(result, "pairs with --project")
