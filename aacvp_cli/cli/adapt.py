@@ -42,6 +42,10 @@ def adapt_command(
     photometric: PhotometricOpt = ADAPT.photometric,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the held-out split.")
                     ] = ADAPT.seed,
+    pseudo_labels: Annotated[Path | None, typer.Option(
+        "--pseudo-labels", help="A run folder of this project fused with --filtered-depth: "
+        "its filtered depth supervises instead of the sparse points (self-training).")
+    ] = None,
     resume: Annotated[bool, typer.Option(
         "--resume", help="Continue the adaptation saved in OUT (adapt_state.pt) until "
         "--minutes in all.")] = False,
@@ -56,7 +60,8 @@ def adapt_command(
     from aacvp_cli.pipeline import adapt
 
     config = AdaptConfig(minutes=minutes, held_out=held_out, photometric=photometric, seed=seed,
-                         device=device)
+                         device=device,
+                         pseudo_labels=None if pseudo_labels is None else str(pseudo_labels))
     print_adapt(adapt(project, out, images, weights, config, threads, resume,
                       progress=StageBars(adapt_minutes=minutes), model=model))
 

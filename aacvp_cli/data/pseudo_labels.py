@@ -39,22 +39,19 @@ def resize_nearest(depth: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.ascontiguousarray(depth[rows[:, None], cols[None, :]], dtype=np.float32)
 
 
-def pseudo_label_arrays(project: Path, run_dir: Path, cache: Path, size: tuple[int, int],
-                        min_share: float = MIN_LABELLED_SHARE) -> dict:
-    """The cache arrays of ``project`` supervised by ``run_dir/filtered/<name>.pfm``.
-
-    ``size``: (W, H) of the training samples. Views without a label file are kept as sources
-    but never chosen as references; so are views with fewer than ``min_share`` labelled pixels.
+def with_pseudo_labels(arrays: dict, run_dir: Path,
+                       min_share: float = MIN_LABELLED_SHARE) -> dict:
+    """``arrays`` (of ``sparse_project_arrays``, made with ``run_dir=run_dir``) with ``depths``
+    replaced by ``run_dir/filtered/<name>.pfm`` resized to the images, ``sparse_depth`` False
+    and ``references`` the views with at least ``min_share`` labelled pixels (a view without a
+    label file stays a source). Other entries (``held_out_depths``) are kept as they are.
     ``InputError`` when the run holds no filtered depth or no view has enough labels.
     """
-    from aacvp_cli.data.sparse_projects import sparse_project_arrays
-
     run_dir = Path(run_dir)
     layout = OutputLayout(run_dir)
     if not (run_dir / "filtered").is_dir():
-        raise InputError(f"{run_dir} has no filtered/ depth maps: run `aacvp fuse {project} "
+        raise InputError(f"{run_dir} has no filtered/ depth maps: run `aacvp fuse PROJECT "
                          f"--run {run_dir} --filtered-depth` first.")
-    arrays = sparse_project_arrays(project, cache, size, run_dir=run_dir)
     height, width = arrays["images"].shape[1:3]
     depths, used = [], []
     for name in arrays["names"]:
@@ -68,9 +65,21 @@ def pseudo_label_arrays(project: Path, run_dir: Path, cache: Path, size: tuple[i
     if not any(used):
         raise InputError(f"{run_dir}/filtered: no view has {min_share:.0%} of its pixels "
                          "labelled; fuse with looser settings or check the run.")
-    arrays.update(depths=np.stack(depths), sparse_depth=np.array(False),
-                  references=np.flatnonzero(used).astype(np.int64))
-    return arrays
+    return {**arrays, "depths": np.stack(depths), "sparse_depth": np.array(False),
+            "references": np.flatnonzero(used).astype(np.int64)}
+
+
+def pseudo_label_arrays(project: Path, run_dir: Path, cache: Path, size: tuple[int, int],
+                        min_share: float = MIN_LABELLED_SHARE) -> dict:
+    """The cache arrays of ``project`` supervised by ``run_dir/filtered/<name>.pfm`` (see
+    :func:`with_pseudo_labels`); ``size``: (W, H) of the training samples."""
+    from aacvp_cli.data.sparse_projects import sparse_project_arrays
+
+    if not (Path(run_dir) / "filtered").is_dir():  # before the slow conversion
+        raise InputError(f"{run_dir} has no filtered/ depth maps: run `aacvp fuse {project} "
+                         f"--run {run_dir} --filtered-depth` first.")
+    return with_pseudo_labels(sparse_project_arrays(project, cache, size, run_dir=run_dir),
+                              run_dir, min_share)
 
 
 def pseudo_label_cache_path(cache: Path, project: Path) -> Path:

@@ -3,8 +3,10 @@
 1. A seeded random share of the project's sparse points (``held_out``, default 10 %) is set
    aside before anything else: no loss ever sees them.
 2. The remaining reliable points (tracks of 3+ images, low reprojection error) give metric
-   depth at their pixels (``data.sparse_projects``); the images give photometric consistency
-   of the warped sources and edge-aware smoothness (``training.photometric``).
+   depth at their pixels (``data.sparse_projects``), or with ``pseudo_labels`` the project's
+   fused, filtered depth supervises densely instead (``data.pseudo_labels``: self-training;
+   the held-out points are still never used); the images give photometric consistency of
+   the warped sources and edge-aware smoothness (``training.photometric``).
 3. Training crops of the project's images (no colour jitter: the photometric term needs the
    real brightness) run for a time budget; BatchNorm keeps its running statistics (batches
    of one project are too small and too alike to re-estimate them).
@@ -34,6 +36,7 @@ import torch
 
 from aacvp_cli.config import DepthConfig
 from aacvp_cli.data.datasets import SampleConfig, make_sample
+from aacvp_cli.data.pseudo_labels import with_pseudo_labels
 from aacvp_cli.data.sparse_projects import held_out_split, sparse_project_arrays
 from aacvp_cli.errors import InputError
 from aacvp_cli.inference.images import auto_levels
@@ -146,6 +149,8 @@ def prepare_project(project: Path, work: Path, cfg: AdaptConfig,
             f"{MIN_HELD_OUT} points for validation; {hint}.")
     arrays = sparse_project_arrays(project, work, cfg.size, images=images, held_out=held,
                                    run_dir=work, scene=scene)
+    if cfg.pseudo_labels is not None:
+        arrays = with_pseudo_labels(arrays, Path(cfg.pseudo_labels))
     refs = _validation_refs(arrays)
     if not refs:
         raise InputError(f"{project}: no image sees enough held-out points to validate.")

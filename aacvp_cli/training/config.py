@@ -69,7 +69,9 @@ class TrainConfig:
 class AdaptConfig:
     """minutes: time budget of the fine-tuning; held_out: share of points kept for validation;
     size: (W, H) of the training crops; photometric / smoothness: loss weights (0: off);
-    val_every: steps between validations."""
+    val_every: steps between validations; pseudo_labels: a run folder of this project whose
+    ``filtered/`` depth (``aacvp fuse --filtered-depth``) supervises densely instead of the
+    training share of the sparse points (None: the points)."""
 
     minutes: float = 10.0
     held_out: float = 0.1
@@ -83,3 +85,4 @@ class AdaptConfig:
     val_every: int = 50
     precision: str = "auto"
     device: str = "cpu"
+    pseudo_labels: str | None = None

@@ -105,3 +105,23 @@ def test_pseudo_labels_need_a_fused_run_and_pair_with_projects(scene_and_project
     add_real_data(tmp_path / "cache", SIZE, RealData((project,), (run,)), on_note=notes.append)
     assert (tmp_path / "cache" / "real" / "pseudo_project.npz").is_file()
     assert "fused depth" in notes[0]
+
+
+def test_adapt_on_pseudo_labels_keeps_the_held_out_points_apart(scene_and_project, tmp_path):
+    from aacvp_cli.training.adapt import AdaptConfig, adapt, prepare_project
+    from tests.inference.helpers import random_checkpoint
+
+    scene, project = scene_and_project
+    labels = tmp_path / "labelled"
+    _write_labels(scene_and_project, labels)
+    base = dict(minutes=0.03, held_out=0.4, size=SIZE, val_every=2, precision="fp32")
+    sparse, refs, held = prepare_project(project, tmp_path / "a", AdaptConfig(**base))
+    cfg = AdaptConfig(**base, pseudo_labels=str(labels))
+    dense, refs_dense, held_dense = prepare_project(project, tmp_path / "b", cfg)
+    # the same held-out points validate; the training depth is the labels, not the points
+    assert (refs_dense, held_dense) == (refs, held)
+    np.testing.assert_array_equal(dense["held_out_depths"], sparse["held_out_depths"])
+    np.testing.assert_array_equal(dense["depths"][1], scene.depths[1].astype(np.float32))
+    assert not bool(dense["sparse_depth"])
+    result = adapt(project, tmp_path / "b", cfg, weights=random_checkpoint(tmp_path / "w.pt"))
+    assert result.iterations > 0 and result.config["pseudo_labels"] == str(labels)
