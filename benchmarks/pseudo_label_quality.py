@@ -26,6 +26,23 @@ from aacvp_cli.io.pfm import read_pfm  # noqa: E402
 from aacvp_cli.scene.colmap import load_scene  # noqa: E402
 
 
+def map_errors(scene, path_of, keep: np.ndarray | None = None):
+    """Per view with a map, ``(depth, observations, rel)``: the map (H, W), the number of its
+    image's sparse observations (of points in ``keep``, (N,) bool over ``scene.points``, when
+    given) and the relative depth error at those that land on a labelled pixel."""
+    for view, rows in zip(scene.views, observation_rows(scene), strict=True):
+        path = path_of(view.name)
+        if not path.is_file():
+            continue
+        if keep is not None:
+            rows = rows[keep[rows]]
+        depth = np.nan_to_num(read_pfm(path)).clip(min=0)
+        K = scaled_K(view.K, (view.width, view.height), (depth.shape[1], depth.shape[0]))
+        z, d = sample_at_points(depth, K, view.cam_from_world, scene.points[rows])
+        ok = d > 0
+        yield depth, len(rows), np.abs(d[ok] - z[ok]) / z[ok]
+
+
 def label_quality(project: Path, run: Path) -> dict[str, dict[str, float]]:
     """Per map kind (``depth``, ``filtered``): labelled pixel share, point coverage, within
     1 % and 5 % (shares of the points that land on a label)."""
@@ -33,23 +50,15 @@ def label_quality(project: Path, run: Path) -> dict[str, dict[str, float]]:
     layout = OutputLayout(run)
     out = {}
     for kind, path_of in (("depth", layout.depth), ("filtered", layout.filtered_depth)):
-        pixels = labelled = points = measured = 0
+        pixels = labelled = points = 0
         rel = []
-        for view, rows in zip(scene.views, observation_rows(scene), strict=True):
-            path = path_of(view.name)
-            if not path.is_file():
-                continue
-            depth = np.nan_to_num(read_pfm(path)).clip(min=0)
-            K = scaled_K(view.K, (view.width, view.height), (depth.shape[1], depth.shape[0]))
-            z, d = sample_at_points(depth, K, view.cam_from_world, scene.points[rows])
-            ok = d > 0
+        for depth, observations, errors in map_errors(scene, path_of):
             pixels += depth.size
             labelled += int((depth > 0).sum())
-            points += len(rows)
-            measured += int(ok.sum())
-            rel.append(np.abs(d[ok] - z[ok]) / z[ok])
+            points += observations
+            rel.append(errors)
         rel = np.concatenate(rel) if rel else np.zeros(0)
-        out[kind] = {"labelled": labelled / max(pixels, 1), "coverage": measured / max(points, 1),
+        out[kind] = {"labelled": labelled / max(pixels, 1), "coverage": rel.size / max(points, 1),
                      "within_1": float((rel < 0.01).mean()) if rel.size else float("nan"),
                      "within_5": float((rel < 0.05).mean()) if rel.size else float("nan")}
     return out
