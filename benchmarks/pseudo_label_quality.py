@@ -19,8 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from aacvp_cli.evaluation.maps import scaled_K  # noqa: E402
-from aacvp_cli.evaluation.sparse import observation_rows, sample_at_points  # noqa: E402
+from aacvp_cli.evaluation.sparse import check_view, map_camera, observation_rows  # noqa: E402
 from aacvp_cli.io.layout import OutputLayout  # noqa: E402
 from aacvp_cli.io.pfm import read_pfm  # noqa: E402
 from aacvp_cli.scene.colmap import load_scene  # noqa: E402
@@ -37,10 +36,9 @@ def map_errors(scene, path_of, keep: np.ndarray | None = None):
         if keep is not None:
             rows = rows[keep[rows]]
         depth = np.nan_to_num(read_pfm(path)).clip(min=0)
-        K = scaled_K(view.K, (view.width, view.height), (depth.shape[1], depth.shape[0]))
-        z, d = sample_at_points(depth, K, view.cam_from_world, scene.points[rows])
-        ok = d > 0
-        yield depth, len(rows), np.abs(d[ok] - z[ok]) / z[ok]
+        item = check_view(view.name, depth, map_camera(view, None, depth.shape),
+                          view.cam_from_world, scene.points[rows])
+        yield depth, item.observations, item.rel
 
 
 def label_quality(project: Path, run: Path) -> dict[str, dict[str, float]]:

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import torch
 
+from aacvp_cli.geometry.camera import resize_nearest
 from aacvp_cli.geometry.visibility import visible_count
 from aacvp_cli.io.atomic import atomic_open
 from aacvp_cli.scene.ranges import depth_range_from_depths
@@ -119,9 +120,7 @@ def _resize_crop(image, depth, K, scale, x0, y0, size):
         new_w, new_h = int(round(full_w * scale)), int(round(full_h * scale))
         image = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
         if depth is not None:
-            cols = np.clip(((np.arange(new_w) + 0.5) * full_w / new_w).astype(int), 0, full_w - 1)
-            rows = np.clip(((np.arange(new_h) + 0.5) * full_h / new_h).astype(int), 0, full_h - 1)
-            depth = depth[rows[:, None], cols[None, :]]
+            depth = resize_nearest(depth, new_w, new_h)
         K = K.copy()
         K[0] *= new_w / full_w
         K[1] *= new_h / full_h

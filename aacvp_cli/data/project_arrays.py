@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from aacvp_cli.errors import InputError
+from aacvp_cli.geometry.camera import resize_nearest
 from aacvp_cli.io.atomic import atomic_open
 from aacvp_cli.io.depth_scale import read_depth_scale
 from aacvp_cli.io.images import read_image_rgb
@@ -52,14 +53,10 @@ def _fit(image: np.ndarray, depth: np.ndarray, K: np.ndarray, size: tuple[int, i
     scale = max(size[0] / w, size[1] / h)
     new_w, new_h = max(size[0], int(round(w * scale))), max(size[1], int(round(h * scale)))
     image = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_AREA)
-    cols = np.clip(((np.arange(new_w) + 0.5) * depth.shape[1] / new_w).astype(int), 0,
-                   depth.shape[1] - 1)
-    rows = np.clip(((np.arange(new_h) + 0.5) * depth.shape[0] / new_h).astype(int), 0,
-                   depth.shape[0] - 1)
     K = np.array(K, dtype=np.float64, copy=True)
     K[0] *= new_w / w
     K[1] *= new_h / h
-    return image, depth[rows[:, None], cols[None, :]], K
+    return image, resize_nearest(depth, new_w, new_h), K
 
 
 def _save(path: Path, arrays: dict) -> Path:

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from aacvp_cli.errors import InputError
+from aacvp_cli.geometry.camera import resize_nearest
 from aacvp_cli.io.atomic import atomic_open
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm
@@ -31,12 +32,11 @@ from aacvp_cli.io.pfm import read_pfm
 MIN_LABELLED_SHARE = 0.05
 
 
-def resize_nearest(depth: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(height, width) float32: ``depth`` (h, w) sampled at the nearest pixel centre."""
-    h, w = depth.shape
-    cols = np.clip(((np.arange(width) + 0.5) * w / width).astype(np.int64), 0, w - 1)
-    rows = np.clip(((np.arange(height) + 0.5) * h / height).astype(np.int64), 0, h - 1)
-    return np.ascontiguousarray(depth[rows[:, None], cols[None, :]], dtype=np.float32)
+def _require_labels(run_dir: Path, project: Path | None = None) -> None:
+    """``InputError`` unless ``run_dir`` holds fused, filtered depth maps."""
+    if not OutputLayout(Path(run_dir)).filtered_dir.is_dir():
+        raise InputError(f"{run_dir} has no filtered/ depth maps: run `aacvp fuse "
+                         f"{project or 'PROJECT'} --run {run_dir} --filtered-depth` first.")
 
 
 def with_pseudo_labels(arrays: dict, run_dir: Path,
@@ -47,11 +47,8 @@ def with_pseudo_labels(arrays: dict, run_dir: Path,
     label file stays a source). Other entries (``held_out_depths``) are kept as they are.
     ``InputError`` when the run holds no filtered depth or no view has enough labels.
     """
-    run_dir = Path(run_dir)
-    layout = OutputLayout(run_dir)
-    if not (run_dir / "filtered").is_dir():
-        raise InputError(f"{run_dir} has no filtered/ depth maps: run `aacvp fuse PROJECT "
-                         f"--run {run_dir} --filtered-depth` first.")
+    _require_labels(run_dir)
+    layout = OutputLayout(Path(run_dir))
     height, width = arrays["images"].shape[1:3]
     depths, used = [], []
     for name in arrays["names"]:
@@ -75,9 +72,7 @@ def pseudo_label_arrays(project: Path, run_dir: Path, cache: Path, size: tuple[i
     :func:`with_pseudo_labels`); ``size``: (W, H) of the training samples."""
     from aacvp_cli.data.sparse_projects import sparse_project_arrays
 
-    if not (Path(run_dir) / "filtered").is_dir():  # before the slow conversion
-        raise InputError(f"{run_dir} has no filtered/ depth maps: run `aacvp fuse {project} "
-                         f"--run {run_dir} --filtered-depth` first.")
+    _require_labels(run_dir, project)  # before the slow conversion
     return with_pseudo_labels(sparse_project_arrays(project, cache, size, run_dir=run_dir),
                               run_dir, min_share)
 

@@ -31,6 +31,19 @@ def scale_intrinsics(K: np.ndarray | torch.Tensor, sx: float, sy: float | None =
     return out
 
 
+def resize_nearest(values: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(height, width, ...) ``values`` (h, w, ...) sampled at the nearest pixel centre, the
+    resize of maps that must not be interpolated (depth: no blend across edges or holes).
+
+    Convention: pixel-centre (COLMAP): output pixel ``u`` reads ``floor((u + 0.5) * w /
+    width)``, so the map stays aligned with an image resized by ``K[:2] *= s``.
+    """
+    h, w = values.shape[:2]
+    cols = np.clip(((np.arange(width) + 0.5) * w / width).astype(np.int64), 0, w - 1)
+    rows = np.clip(((np.arange(height) + 0.5) * h / height).astype(np.int64), 0, h - 1)
+    return values[rows[:, None], cols[None, :]]
+
+
 def pixel_grid(height: int, width: int, device=None, dtype=None) -> torch.Tensor:
     """(3, H*W) homogeneous pixel centres ``(u + 0.5, v + 0.5, 1)``, row-major (float32 unless
     ``dtype``).

@@ -52,8 +52,12 @@ class OutputLayout:
     def mask(self, name: str) -> Path:
         return self.root / "masks" / f"{name}.png"
 
+    @property
+    def filtered_dir(self) -> Path:
+        return self.root / "filtered"
+
     def filtered_depth(self, name: str) -> Path:
-        return self.root / "filtered" / f"{name}.pfm"
+        return self.filtered_dir / f"{name}.pfm"
 
     def normal(self, name: str) -> Path:
         return self.root / "normal" / f"{name}.pfm"

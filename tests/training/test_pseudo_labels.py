@@ -7,13 +7,10 @@ import pytest
 import torch
 
 from aacvp_cli.data.datasets import SampleConfig, load_scene_arrays, make_sample
-from aacvp_cli.data.pseudo_labels import (
-    pseudo_label_arrays,
-    pseudo_project_to_cache,
-    resize_nearest,
-)
+from aacvp_cli.data.pseudo_labels import pseudo_label_arrays, pseudo_project_to_cache
 from aacvp_cli.data.synthetic import generate_scene, write_colmap_project
 from aacvp_cli.errors import InputError
+from aacvp_cli.geometry.camera import resize_nearest
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import write_pfm
 from aacvp_cli.training.losses import ground_truth_pyramid, multilevel_loss
