@@ -382,8 +382,53 @@ def adapt(project: Path, out: Path | None = None, images: Path | None = None,
     resolve_weights(weights)
     prepared = prepare_project(project, out_dir, config, images)
     with _stage(progress, "adapt") as on_step:
-        return fine_tune(project, out_dir, config, weights=weights, images=images,
-                         on_step=on_step, prepared=prepared, resume=resume)
+        result = fine_tune(project, out_dir, config, weights=weights, images=images,
+                           on_step=on_step, prepared=prepared, resume=resume)
+        if result.kept and config.depth_check:
+            if on_step is not None:
+                on_step({"status": "checking at the depth stage's resolution"})
+            _check_adapted(project, out_dir, result, config, weights, images, threads)
+    return result
+
+
+#: The folder of a run where the adaptation's depth-resolution check writes its maps.
+ADAPT_CHECK_DIR = "adapt_check"
+
+
+def _check_adapted(project: Path, out_dir: Path, result, config, weights: Path | None,
+                   images: Path | None, threads: int | None) -> None:
+    """Score the validation references' held-out points on depth maps at the depth stage's
+    own resolution (default ``InferenceConfig``), with the original and with the adapted
+    weights (``OUT/adapt_check/{before,after}``); when the adapted ones do not score higher,
+    they are not kept: ``adapted.pt`` becomes ``adapted_rejected.pt``. Updates ``result``
+    (``depth_check``, ``kept``, ``path``) and ``adapt.json``."""
+    from aacvp_cli.evaluation.sparse import check_scene
+    from aacvp_cli.io.atomic import atomic_write_text
+    from aacvp_cli.scene.colmap import load_scene
+    from aacvp_cli.training.adapt import validation_points
+
+    started = time.monotonic()
+    scene = load_scene(project, images=images, out_dir=out_dir, check_images=False)
+    points = validation_points(scene, config)
+    refs = scene.require_views(result.validation_references)
+    depth_config = InferenceConfig(device=config.device, threads=threads,
+                                   precision=config.precision)
+    scores = {}
+    for tag, weights_file in (("before", weights), ("after", Path(result.path))):
+        run = out_dir / ADAPT_CHECK_DIR / tag
+        depth_maps(scene, run, refs, depth_config, weights_file)
+        report = check_scene(scene, run, points=points, views=refs, skip_missing=True)
+        scores[tag] = report.overall.shares()[0]
+    result.depth_check = {**scores, "references": len(refs),
+                          "observations": report.overall.observations,
+                          "seconds": round(time.monotonic() - started, 1)}
+    if not scores["after"] > scores["before"]:
+        rejected = Path(result.path).with_name("adapted_rejected.pt")
+        Path(result.path).replace(rejected)
+        result.kept, result.path = False, None
+        log.info("The adapted weights scored %.3f at the depth stage's resolution against "
+                 "%.3f before: not kept (%s).", scores["after"], scores["before"], rejected)
+    atomic_write_text(out_dir / "adapt.json", result.to_json())
 
 
 def fuse_maps(project: Path, out_dir: Path, config=None, *, images: Path | None = None,

@@ -19,22 +19,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from pseudo_label_quality import map_errors  # noqa: E402
 
 from aacvp_cli.data.sparse_projects import held_out_split  # noqa: E402
-from aacvp_cli.io.layout import OutputLayout  # noqa: E402
+from aacvp_cli.evaluation.sparse import check_scene  # noqa: E402
 from aacvp_cli.scene.colmap import load_scene  # noqa: E402
 
 
 def within_1(scene, run: Path, keep: np.ndarray | None) -> tuple[float, int]:
-    """Share of the observations (of ``keep`` points) within 1 % and their number."""
-    hits = total = 0
-    for _, observations, rel in map_errors(scene, OutputLayout(run).depth, keep):
-        hits += int((rel < 0.01).sum())
-        total += observations
-    return hits / max(total, 1), total
+    """Share of the observations (of ``keep`` points) within 1 % and their number, over the
+    images that have a depth map in ``run``."""
+    overall = check_scene(scene, run, points=keep, skip_missing=True).overall
+    return overall.shares()[0], overall.observations
 
 
 def main() -> None:

@@ -46,6 +46,11 @@ def adapt_command(
         "--pseudo-labels", help="A run folder of this project fused with --filtered-depth: "
         "its filtered depth supervises instead of the sparse points (self-training).")
     ] = None,
+    depth_check: Annotated[bool, typer.Option(
+        "--depth-check/--no-depth-check", help="When the adapted weights win at the training "
+        "resolution, also compare both weight files on depth maps at the depth stage's own "
+        "resolution (the validation references) and keep the adapted ones only if they win "
+        "there too.")] = ADAPT.depth_check,
     resume: Annotated[bool, typer.Option(
         "--resume", help="Continue the adaptation saved in OUT (adapt_state.pt) until "
         "--minutes in all.")] = False,
@@ -54,13 +59,14 @@ def adapt_command(
 ) -> None:
     """Fine-tune the network on this project's images and sparse points; keep it if it helps.
 
-    Writes OUT/adapted.pt (only when the held-out sparse points score better than before)
-    and OUT/adapt.json; use it with --weights OUT/adapted.pt, or run reconstruct --adapt.
+    Writes OUT/adapted.pt (only when the held-out sparse points score better than before, at
+    the training resolution and then on depth maps at the depth stage's own) and
+    OUT/adapt.json; use it with --weights OUT/adapted.pt, or run reconstruct --adapt.
     """
     from aacvp_cli.pipeline import adapt
 
     config = AdaptConfig(minutes=minutes, held_out=held_out, photometric=photometric, seed=seed,
-                         device=device,
+                         device=device, depth_check=depth_check,
                          pseudo_labels=None if pseudo_labels is None else str(pseudo_labels))
     print_adapt(adapt(project, out, images, weights, config, threads, resume,
                       progress=StageBars(adapt_minutes=minutes), model=model))

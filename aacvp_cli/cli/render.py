@@ -72,6 +72,9 @@ class StageBars:
         task = progress.add_task("adapting", total=seconds, status="")
 
         def on_step(info: dict) -> None:
+            if "status" in info:  # a phase after the fine-tuning (the depth-resolution check)
+                progress.update(task, completed=seconds, status=info["status"])
+                return
             progress.update(task, completed=min(info["elapsed"], seconds), status=(
                 f"it {info['iteration']}  loss {info['loss']:.3f}  held-out within 1 % "
                 f"{info['score']:.3f} (before {info['before']:.3f})"))
@@ -115,13 +118,21 @@ def print_summary(summary) -> None:
 
 def print_adapt(result) -> None:
     """The held-out score before and after an adaptation, and whether its weights were kept."""
+    check = result.depth_check
     verdict = ("[green]kept[/green]: " + str(result.path)) if result.kept else (
-        "[yellow]not kept[/yellow]: the held-out score did not improve; the original weights "
-        "stay in use")
+        "[yellow]not kept[/yellow]: the held-out score did not improve"
+        + (" at the depth stage's resolution" if check else "")
+        + "; the original weights stay in use")
     console.print(
         f"held-out sparse points within 1 %: {result.before:.3f} before, {result.after:.3f} "
         f"after ({result.iterations} iterations, {result.minutes:.1f} min, "
-        f"{result.held_out_points:,} held-out points); {verdict}", highlight=False)
+        f"{result.held_out_points:,} held-out points)", highlight=False)
+    if check:
+        console.print(
+            f"at the depth stage's resolution ({check['references']} references, "
+            f"{check['observations']:,} held-out observations, {check['seconds']:.0f} s): "
+            f"{check['before']:.3f} before, {check['after']:.3f} after", highlight=False)
+    console.print(verdict, highlight=False)
 
 
 def print_cloud(result) -> None:

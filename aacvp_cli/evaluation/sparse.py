@@ -18,6 +18,7 @@ Convention: COLMAP pixels (pixel centres at ``u + 0.5``; nearest centre = ``floo
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -198,9 +199,28 @@ def sparse_check(project: Path, run: Path | None = None, images: Path | None = N
     if not any(view.name in maps for view in scene.views):
         raise InputError(f"None of the {len(maps)} depth maps in {run} belongs to a registered "
                          f"image of {project} (e.g. '{next(iter(maps))}').")
+    return check_scene(scene, run, maps, flag_drop=flag_drop, skip_missing=skip_missing,
+                       on_image=on_image)
+
+
+def check_scene(scene, run: Path, maps: dict[str, Path] | None = None,
+                points: np.ndarray | None = None, views: Sequence[int] | None = None,
+                flag_drop: float = FLAG_DROP, skip_missing: bool = False,
+                on_image=None) -> SparseReport:
+    """The sparse check of a loaded ``scene``'s depth maps in ``run``.
+
+    ``maps``: ``{name: file}`` (default: ``collect_maps(run)``); ``points``: (N,) bool over
+    ``scene.points``, only the observations of those points count (e.g. a held-out split);
+    ``views``: indices into ``scene.views`` to check (default: every view).
+    """
+    maps = collect_maps(run) if maps is None else maps
     entries = _run_entries(run)
+    rows_per_view = observation_rows(scene)
     results, skipped = [], []
-    for view, rows in zip(scene.views, observation_rows(scene), strict=True):
+    for index in range(len(scene.views)) if views is None else views:
+        view, rows = scene.views[index], rows_per_view[index]
+        if points is not None:
+            rows = rows[points[rows]]
         if skip_missing and view.name not in maps:
             skipped.append(view.name)
             continue

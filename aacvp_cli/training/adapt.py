@@ -79,6 +79,7 @@ class AdaptResult:
     history: list[dict] = field(default_factory=list)
     config: dict = field(default_factory=dict)
     path: str | None = None
+    depth_check: dict | None = None
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2) + "\n"
@@ -110,6 +111,16 @@ def held_out_score(model, arrays: dict, refs: list[int], views: int = 5) -> floa
             total += int(ok.sum())
     model.train(was_training)
     return hits / total if total else float("nan")
+
+
+def validation_points(scene, cfg: AdaptConfig) -> np.ndarray:
+    """(N,) bool over ``scene.points``: the held-out points adapt validates on (its seeded
+    split, reliable ones only: tracks of 3+ images, low reprojection error)."""
+    from aacvp_cli.data.sparse_projects import reliable_points
+    from aacvp_cli.scene.colmap import read_reconstruction
+
+    held = held_out_split(len(scene.points), cfg.held_out, cfg.seed)
+    return held & reliable_points(read_reconstruction(scene.model_dir), scene.point_ids)
 
 
 def _validation_refs(arrays: dict) -> list[int]:
@@ -165,9 +176,10 @@ def _save_state(path: Path, state: dict) -> None:
 
 
 def _settings(cfg: AdaptConfig) -> dict:
-    """What must match for a saved adaptation to be continued (not the budget or device)."""
+    """What must match for a saved adaptation to be continued (not the budget, the device or
+    the check after training)."""
     return json.loads(json.dumps({k: v for k, v in asdict(cfg).items()
-                                  if k not in ("minutes", "device")}))
+                                  if k not in ("minutes", "device", "depth_check")}))
 
 
 def _load_state(path: Path, weights_sha: str, cfg: AdaptConfig) -> dict | None:

@@ -71,7 +71,10 @@ class AdaptConfig:
     size: (W, H) of the training crops; photometric / smoothness: loss weights (0: off);
     val_every: steps between validations; pseudo_labels: a run folder of this project whose
     ``filtered/`` depth (``aacvp fuse --filtered-depth``) supervises densely instead of the
-    training share of the sparse points (None: the points)."""
+    training share of the sparse points (None: the points); depth_check: when the adapted
+    weights win at the training resolution, also run the depth stage at its own resolution
+    on the validation references with both weight files and keep the adapted ones only when
+    they win there too."""
 
     minutes: float = 10.0
     held_out: float = 0.1
@@ -86,3 +89,4 @@ class AdaptConfig:
     precision: str = "auto"
     device: str = "cpu"
     pseudo_labels: str | None = None
+    depth_check: bool = True

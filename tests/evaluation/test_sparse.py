@@ -11,7 +11,7 @@ import pytest
 from aacvp_cli.data.synthetic import generate_scene, write_colmap_project
 from aacvp_cli.errors import InputError
 from aacvp_cli.evaluation.maps import scaled_K
-from aacvp_cli.evaluation.sparse import observation_rows, sparse_check
+from aacvp_cli.evaluation.sparse import check_scene, observation_rows, sparse_check
 from aacvp_cli.io.pfm import write_pfm
 from aacvp_cli.io.views_json import ReferenceEntry, ViewsFile, write_views_json
 
@@ -113,6 +113,26 @@ def test_wrong_map_is_flagged_and_missing_map_counts(project):
     kept = sparse_check(root / "proj", run, skip_missing=True)
     assert kept.skipped == [scene.names[3]] and len(kept.images) == 3
     assert kept.overall.shares()[0] == pytest.approx(good / seen)
+
+
+def test_a_point_subset_and_a_view_subset_count_only_their_observations(project):
+    from aacvp_cli.scene.colmap import load_scene
+
+    root, scene = project
+    run = root / "run_subset"
+    for view, (name, depth) in enumerate(zip(scene.names, _exact_maps(scene, scene.K[0], SIZE),
+                                             strict=True)):
+        write_pfm(run / "depth" / f"{name}.pfm", depth * (1.2 if view == 0 else 1.0))
+    loaded = load_scene(root / "proj", out_dir=run, check_images=False)
+    points = np.zeros(len(loaded.points), bool)
+    points[::3] = True  # a held-out split, say
+    report = check_scene(loaded, run, points=points, views=[0, 2])
+    rows = observation_rows(loaded)
+    expected = [int(points[rows[v]].sum()) for v in (0, 2)]
+    assert [i.name for i in report.images] == [loaded.views[0].name, loaded.views[2].name]
+    assert [i.observations for i in report.images] == expected
+    # view 0 is 20 % off everywhere, view 2 exact: the pooled share is view 2's share
+    assert report.overall.shares()[0] == pytest.approx(expected[1] / sum(expected))
 
 
 def test_errors(project, tmp_path):

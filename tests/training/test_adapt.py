@@ -79,3 +79,55 @@ def test_an_interrupted_adaptation_resumes_where_it_stopped(project, weights, tm
     assert [h["iteration"] for h in resumed.history][:2] == [0, 2]
     with pytest.raises(Exception, match="other settings"):
         adapt(project, out, _cfg(minutes=5.0, seed=3), weights=weights, resume=True)
+
+
+@pytest.mark.parametrize(("after", "kept"), [(0.4, False), (0.6, True)])
+def test_the_depth_stage_check_decides_whether_the_adapted_weights_are_kept(
+        project, weights, tmp_path, monkeypatch, after, kept):
+    from types import SimpleNamespace
+
+    from aacvp_cli import pipeline
+    from aacvp_cli.evaluation import sparse
+    from aacvp_cli.evaluation.sparse import observation_rows
+    from aacvp_cli.scene.colmap import load_scene
+
+    scores = iter([0.1, 0.3] + [0.2] * 1000)  # better at the training resolution
+    monkeypatch.setattr(adapt_module, "held_out_score", lambda *args, **kw: next(scores))
+    seen = []
+    real_check = sparse.check_scene
+
+    def check_scene(scene, run, **kw):
+        report = real_check(scene, run, **kw)  # the real maps of the validation references
+        seen.append((run.name, [i.name for i in report.images], report.overall.observations))
+        share = {"before": 0.5, "after": after}[run.name]
+        return SimpleNamespace(overall=SimpleNamespace(shares=lambda: [share],
+                                                       observations=report.overall.observations))
+
+    monkeypatch.setattr(sparse, "check_scene", check_scene)
+    out = tmp_path / "run"
+    result = pipeline.adapt(project, out, weights=weights, config=_cfg(minutes=0.02),
+                            threads=1)
+    assert [s[0] for s in seen] == ["before", "after"]
+    assert seen[0][1] == seen[1][1] == result.validation_references  # every one has a map
+    scene = load_scene(project, out_dir=out, check_images=False)
+    points = adapt_module.validation_points(scene, _cfg())
+    rows = observation_rows(scene)
+    held = sum(int(points[rows[i]].sum()) for i in scene.require_views(seen[0][1]))
+    assert 0 < seen[0][2] == held < sum(len(rows[i]) for i in scene.require_views(seen[0][1]))
+    assert result.kept is kept and (out / "adapted.pt").is_file() is kept
+    assert (out / "adapted_rejected.pt").is_file() is not kept
+    record = json.loads((out / "adapt.json").read_text())
+    assert record["kept"] is kept and record["depth_check"]["before"] == 0.5
+    assert record["depth_check"]["after"] == after and record["after"] == 0.3
+
+
+def test_no_depth_check_keeps_what_the_training_resolution_chose(project, weights, tmp_path,
+                                                                 monkeypatch):
+    from aacvp_cli import pipeline
+
+    scores = iter([0.1, 0.3] + [0.2] * 1000)
+    monkeypatch.setattr(adapt_module, "held_out_score", lambda *args, **kw: next(scores))
+    result = pipeline.adapt(project, tmp_path / "run", weights=weights,
+                            config=_cfg(minutes=0.02, depth_check=False), threads=1)
+    assert result.kept and result.depth_check is None
+    assert not (tmp_path / "run" / "adapt_check").exists()
