@@ -46,6 +46,11 @@ def adapt_command(
         "--pseudo-labels", help="A run folder of this project fused with --filtered-depth: "
         "its filtered depth supervises instead of the sparse points (self-training).")
     ] = None,
+    depth_share: Annotated[float, typer.Option(
+        "--depth-share", min=0.0, max=1.0,
+        help="Share of the training crops taken from the images at the depth stage's own "
+        "resolution (with its finest pyramid levels); the rest come from images at twice "
+        "the crop's size.")] = ADAPT.depth_share,
     depth_check: Annotated[bool, typer.Option(
         "--depth-check/--no-depth-check", help="When the adapted weights win at the training "
         "resolution, also compare both weight files on depth maps at the depth stage's own "
@@ -67,6 +72,7 @@ def adapt_command(
 
     config = AdaptConfig(minutes=minutes, held_out=held_out, photometric=photometric, seed=seed,
                          device=device, depth_check=depth_check,
+                         depth_share=depth_share,
                          pseudo_labels=None if pseudo_labels is None else str(pseudo_labels))
     print_adapt(adapt(project, out, images, weights, config, threads, resume,
                       progress=StageBars(adapt_minutes=minutes), model=model))

@@ -28,7 +28,7 @@ import json
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,8 @@ log = logging.getLogger(__name__)
 MIN_HELD_OUT = 100
 #: References scored at each validation (evenly spread over the project).
 VALIDATION_REFERENCES = 12
+#: Most pyramid levels of a training crop taken at the depth stage's resolution.
+DEPTH_SCALE_LEVELS = 2
 #: The resumable state of an adaptation, in its output folder.
 STATE_NAME = "adapt_state.pt"
 
@@ -138,8 +140,39 @@ def _freeze_batchnorm(model) -> None:
             module.eval()
 
 
+@dataclass
+class PreparedProject:
+    """What adapt trains and validates on: the project's arrays at the training resolution
+    (short side twice the crop's) with the held-out split, the validation references (indices
+    into the arrays' views), the number of held-out points and, with ``depth_share`` > 0, the
+    same arrays at the depth stage's own resolution (else None)."""
+
+    arrays: dict
+    refs: list[int]
+    held_points: int
+    depth_arrays: dict | None = None
+
+
+def depth_stage_short_side(scene, max_size: int | None = None) -> int:
+    """The short side the depth stage processes the scene's largest image at (``--max-size``:
+    the longest side is scaled down to it, never up)."""
+    from aacvp_cli.config import InferenceConfig
+
+    max_size = InferenceConfig().max_size if max_size is None else max_size
+    view = max(scene.views, key=lambda v: v.width * v.height)
+    scale = min(1.0, max_size / max(view.width, view.height))
+    return int(round(min(view.width, view.height) * scale))
+
+
+def depth_levels(short_side: int) -> int:
+    """Pyramid levels above the finest for training crops at the depth stage's resolution:
+    the depth stage's own (``auto_levels``), at most 2 so that a crop's coarsest level keeps
+    some context (its finest levels then see the pixel scales of the depth stage's)."""
+    return min(DEPTH_SCALE_LEVELS, auto_levels(short_side))
+
+
 def prepare_project(project: Path, work: Path, cfg: AdaptConfig,
-                    images: Path | None = None) -> tuple[dict, list[int], int]:
+                    images: Path | None = None) -> PreparedProject:
     """The project's arrays with the held-out split, the validation references and the number
     of held-out points (InputError when the project is too small to hold any out)."""
     from aacvp_cli.scene.colmap import load_scene
@@ -160,12 +193,20 @@ def prepare_project(project: Path, work: Path, cfg: AdaptConfig,
             f"{MIN_HELD_OUT} points for validation; {hint}.")
     arrays = sparse_project_arrays(project, work, cfg.size, images=images, held_out=held,
                                    run_dir=work, scene=scene)
+    depth_arrays = None
+    if cfg.depth_share > 0:
+        upscale = depth_stage_short_side(scene) / min(cfg.size)
+        depth_arrays = sparse_project_arrays(project, work, cfg.size, upscale=upscale,
+                                             images=images, held_out=held, run_dir=work,
+                                             scene=scene)
     if cfg.pseudo_labels is not None:
         arrays = with_pseudo_labels(arrays, Path(cfg.pseudo_labels))
+        if depth_arrays is not None:
+            depth_arrays = with_pseudo_labels(depth_arrays, Path(cfg.pseudo_labels))
     refs = _validation_refs(arrays)
     if not refs:
         raise InputError(f"{project}: no image sees enough held-out points to validate.")
-    return arrays, refs, int(held.sum())
+    return PreparedProject(arrays, refs, int(held.sum()), depth_arrays)
 
 
 def _save_state(path: Path, state: dict) -> None:
@@ -203,7 +244,7 @@ def _load_state(path: Path, weights_sha: str, cfg: AdaptConfig) -> dict | None:
 
 def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None = None,
           images: Path | None = None, on_step: Callable[[dict], None] | None = None,
-          prepared: tuple[dict, list[int], int] | None = None,
+          prepared: PreparedProject | None = None,
           resume: bool = False) -> AdaptResult:
     """Fine-tune ``weights`` (default: the shipped file) on ``project``; see the module.
 
@@ -216,12 +257,17 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
     weights = Path(weights) if weights is not None else DEFAULT_WEIGHTS
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    arrays, refs, held_points = prepared or prepare_project(project, out_dir, cfg, images)
+    prepared = prepared or prepare_project(project, out_dir, cfg, images)
+    arrays, refs, held_points = prepared.arrays, prepared.refs, prepared.held_points
     payload = read_checkpoint(weights)
     model = model_from_payload(payload, weights).to(cfg.device)
     model.amp_dtype = resolve_precision(cfg.precision, cfg.device)
     train_cfg = TrainConfig(out_dir=out_dir, cache_dir=out_dir, levels=1, num_views=cfg.views,
                             size=cfg.size, network=model.config)
+    depth_cfg = None
+    if prepared.depth_arrays is not None:
+        depth_cfg = replace(
+            train_cfg, levels=depth_levels(prepared.depth_arrays["images"].shape[1]))
     weights_sha = file_sha256(weights)
     state_path = out_dir / STATE_NAME
     saved = _load_state(state_path, weights_sha, cfg) if resume else None
@@ -266,9 +312,11 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
 
     try:
         while time.monotonic() - start < 60 * cfg.minutes:
-            batch = collate([make_sample(arrays, sample_cfg, rng)
+            at_depth_scale = depth_cfg is not None and rng.random() < cfg.depth_share
+            source = prepared.depth_arrays if at_depth_scale else arrays
+            batch = collate([make_sample(source, sample_cfg, rng)
                              for _ in range(cfg.batch_size)], cfg.device)
-            out, _, loss, _ = run_batch(model, batch, train_cfg)
+            out, _, loss, _ = run_batch(model, batch, depth_cfg if at_depth_scale else train_cfg)
             loss = loss + self_supervised_loss(batch, out["depths"][0], cfg.photometric,
                                                cfg.smoothness)
             optimizer.zero_grad(set_to_none=True)

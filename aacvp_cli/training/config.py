@@ -74,7 +74,9 @@ class AdaptConfig:
     training share of the sparse points (None: the points); depth_check: when the adapted
     weights win at the training resolution, also run the depth stage at its own resolution
     on the validation references with both weight files and keep the adapted ones only when
-    they win there too."""
+    they win there too; depth_share: share of the batches whose crops come from the images
+    at the depth stage's resolution, with its finest pyramid levels (the rest at the training
+    resolution, short side twice the crop's)."""
 
     minutes: float = 10.0
     held_out: float = 0.1
@@ -90,3 +92,4 @@ class AdaptConfig:
     device: str = "cpu"
     pseudo_labels: str | None = None
     depth_check: bool = True
+    depth_share: float = 0.0

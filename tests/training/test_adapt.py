@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -131,3 +132,35 @@ def test_no_depth_check_keeps_what_the_training_resolution_chose(project, weight
                             config=_cfg(minutes=0.02, depth_check=False), threads=1)
     assert result.kept and result.depth_check is None
     assert not (tmp_path / "run" / "adapt_check").exists()
+
+
+def test_a_depth_share_trains_on_crops_at_the_depth_stage_resolution(project, weights,
+                                                                     tmp_path, monkeypatch):
+    from aacvp_cli.inference.images import auto_levels
+
+    cfg = _cfg(size=(32, 24), depth_share=1.0)  # training arrays: short side 48; images: 96
+    prepared = adapt_module.prepare_project(project, tmp_path / "run", cfg)
+    assert prepared.arrays["images"].shape[1:3] == (48, 64)
+    assert prepared.depth_arrays["images"].shape[1:3] == (96, 128)
+    # the same points, at each resolution's pixels (fewer share a pixel at the finer one)
+    assert (prepared.depth_arrays["depths"] > 0).sum() >= (prepared.arrays["depths"] > 0).sum()
+    np.testing.assert_array_equal(prepared.depth_arrays["K"][:, :2] / 2,
+                                  prepared.arrays["K"][:, :2])
+    levels = []
+    real_run_batch = adapt_module.run_batch
+
+    def run_batch(model, batch, train_cfg):
+        levels.append((train_cfg.levels, tuple(batch["images"].shape[-2:])))
+        return real_run_batch(model, batch, train_cfg)
+
+    monkeypatch.setattr(adapt_module, "run_batch", run_batch)
+    adapt(project, tmp_path / "run", cfg, weights=weights, prepared=prepared)
+    expected = min(adapt_module.DEPTH_SCALE_LEVELS, auto_levels(96))
+    assert levels and set(levels) == {(expected, (24, 32))}
+    assert adapt_module.depth_stage_short_side(load_scene_for(project)) == 96
+
+
+def load_scene_for(project):
+    from aacvp_cli.scene.colmap import load_scene
+
+    return load_scene(project, check_images=False)

@@ -112,11 +112,12 @@ def test_adapt_on_pseudo_labels_keeps_the_held_out_points_apart(scene_and_projec
     labels = tmp_path / "labelled"
     _write_labels(scene_and_project, labels)
     base = dict(minutes=0.03, held_out=0.4, size=SIZE, val_every=2, precision="fp32")
-    sparse, refs, held = prepare_project(project, tmp_path / "a", AdaptConfig(**base))
+    before = prepare_project(project, tmp_path / "a", AdaptConfig(**base))
     cfg = AdaptConfig(**base, pseudo_labels=str(labels))
-    dense, refs_dense, held_dense = prepare_project(project, tmp_path / "b", cfg)
+    after = prepare_project(project, tmp_path / "b", cfg)
+    sparse, dense = before.arrays, after.arrays
     # the same held-out points validate; the training depth is the labels, not the points
-    assert (refs_dense, held_dense) == (refs, held)
+    assert (after.refs, after.held_points) == (before.refs, before.held_points)
     np.testing.assert_array_equal(dense["held_out_depths"], sparse["held_out_depths"])
     np.testing.assert_array_equal(dense["depths"][1], scene.depths[1].astype(np.float32))
     assert not bool(dense["sparse_depth"])
