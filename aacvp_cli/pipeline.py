@@ -391,10 +391,6 @@ def adapt(project: Path, out: Path | None = None, images: Path | None = None,
     return result
 
 
-#: The folder of a run where the adaptation's depth-resolution check writes its maps.
-ADAPT_CHECK_DIR = "adapt_check"
-
-
 def _check_adapted(project: Path, out_dir: Path, result, config, weights: Path | None,
                    images: Path | None, threads: int | None) -> None:
     """Score the validation references' held-out points on depth maps at the depth stage's
@@ -415,7 +411,7 @@ def _check_adapted(project: Path, out_dir: Path, result, config, weights: Path |
                                    precision=config.precision)
     scores = {}
     for tag, weights_file in (("before", weights), ("after", Path(result.path))):
-        run = out_dir / ADAPT_CHECK_DIR / tag
+        run = OutputLayout(out_dir).adapt_check(tag)
         depth_maps(scene, run, refs, depth_config, weights_file)
         report = check_scene(scene, run, points=points, views=refs, skip_missing=True)
         scores[tag] = report.overall.shares()[0]

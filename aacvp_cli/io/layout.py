@@ -59,6 +59,11 @@ class OutputLayout:
     def filtered_depth(self, name: str) -> Path:
         return self.filtered_dir / f"{name}.pfm"
 
+    def adapt_check(self, weights: str) -> Path:
+        """The run folder of adapt's depth-resolution check with ``weights`` (``before`` /
+        ``after``)."""
+        return self.root / "adapt_check" / weights
+
     def normal(self, name: str) -> Path:
         return self.root / "normal" / f"{name}.pfm"
 
