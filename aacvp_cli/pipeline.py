@@ -387,12 +387,12 @@ def adapt(project: Path, out: Path | None = None, images: Path | None = None,
         if result.kept and config.depth_check:
             if on_step is not None:
                 on_step({"status": "checking at the depth stage's resolution"})
-            _check_adapted(project, out_dir, result, config, weights, images, threads)
+            _check_adapted(prepared.scene, out_dir, result, config, weights, threads)
     return result
 
 
-def _check_adapted(project: Path, out_dir: Path, result, config, weights: Path | None,
-                   images: Path | None, threads: int | None) -> None:
+def _check_adapted(scene: Scene, out_dir: Path, result, config, weights: Path | None,
+                   threads: int | None) -> None:
     """Score the validation references' held-out points on depth maps at the depth stage's
     own resolution (default ``InferenceConfig``), with the original and with the adapted
     weights (``OUT/adapt_check/{before,after}``); when the adapted ones do not score higher,
@@ -400,11 +400,9 @@ def _check_adapted(project: Path, out_dir: Path, result, config, weights: Path |
     (``depth_check``, ``kept``, ``path``) and ``adapt.json``."""
     from aacvp_cli.evaluation.sparse import check_scene
     from aacvp_cli.io.atomic import atomic_write_text
-    from aacvp_cli.scene.colmap import load_scene
     from aacvp_cli.training.adapt import validation_points
 
     started = time.monotonic()
-    scene = load_scene(project, images=images, out_dir=out_dir, check_images=False)
     points = validation_points(scene, config)
     refs = scene.require_views(result.validation_references)
     depth_config = InferenceConfig(device=config.device, threads=threads,

@@ -49,6 +49,7 @@ from aacvp_cli.network.checkpoint import (
     save_checkpoint,
 )
 from aacvp_cli.network.fast_inference import resolve_precision
+from aacvp_cli.scene.model import Scene
 from aacvp_cli.training.config import AdaptConfig
 from aacvp_cli.training.photometric import self_supervised_loss
 from aacvp_cli.training.train import TrainConfig, collate, run_batch
@@ -144,24 +145,25 @@ def _freeze_batchnorm(model) -> None:
 class PreparedProject:
     """What adapt trains and validates on: the project's arrays at the training resolution
     (short side twice the crop's) with the held-out split, the validation references (indices
-    into the arrays' views), the number of held-out points and, with ``depth_share`` > 0, the
-    same arrays at the depth stage's own resolution (else None)."""
+    into the arrays' views), the number of held-out points, the loaded scene and, with
+    ``depth_share`` > 0, the same arrays at the depth stage's own resolution (else None)."""
 
     arrays: dict
     refs: list[int]
     held_points: int
+    scene: Scene | None = None
     depth_arrays: dict | None = None
 
 
 def depth_stage_short_side(scene, max_size: int | None = None) -> int:
-    """The short side the depth stage processes the scene's largest image at (``--max-size``:
-    the longest side is scaled down to it, never up)."""
+    """The short side of the scene's largest image in the depth stage's processed grid
+    (``inference.images.processed_size`` at ``--max-size``, default ``InferenceConfig``'s)."""
     from aacvp_cli.config import InferenceConfig
+    from aacvp_cli.inference.images import processed_size
 
     max_size = InferenceConfig().max_size if max_size is None else max_size
-    view = max(scene.views, key=lambda v: v.width * v.height)
-    scale = min(1.0, max_size / max(view.width, view.height))
-    return int(round(min(view.width, view.height) * scale))
+    grid = processed_size(max(scene.views, key=lambda v: v.width * v.height), max_size)
+    return min(grid.width, grid.height)
 
 
 def depth_levels(short_side: int) -> int:
@@ -206,7 +208,7 @@ def prepare_project(project: Path, work: Path, cfg: AdaptConfig,
     refs = _validation_refs(arrays)
     if not refs:
         raise InputError(f"{project}: no image sees enough held-out points to validate.")
-    return PreparedProject(arrays, refs, int(held.sum()), depth_arrays)
+    return PreparedProject(arrays, refs, int(held.sum()), scene, depth_arrays)
 
 
 def _save_state(path: Path, state: dict) -> None:
