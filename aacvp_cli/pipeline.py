@@ -277,6 +277,8 @@ def depth_maps(
     from aacvp_cli.inference.runner import DepthRunner
 
     ctx, plan, bad_images = _prepare(scene, out_dir, refs, config or InferenceConfig(), weights)
+    if not overwrite:
+        _adopt_checked_maps(ctx, plan)
     summary = RunSummary(out_dir=ctx.layout.root, device=str(ctx.device),
                          precision=precision_name(ctx.model), levels=ctx.levels)
     progress = on_progress or (lambda event: None)
@@ -302,6 +304,25 @@ def depth_maps(
         summary.peak_device_mb = peak_device_mb(ctx.device)
         ctx.record.set("summary", _summary_dict(summary, time.perf_counter() - started))
     return summary
+
+
+#: adapt's check folders whose depth maps a depth run of the same folder may take over.
+ADAPT_CHECK_TAGS = ("after", "before")
+
+
+def _adopt_checked_maps(ctx, plan) -> None:
+    """Take over the maps adapt's depth check computed in this run folder with the same
+    weights and settings (``OUT/adapt_check/{after,before}``) instead of computing them again:
+    ``aacvp reconstruct --adapt`` and a depth run with ``adapted.pt`` find 12 maps done."""
+    from aacvp_cli.inference.runner import adopt_finished
+
+    for tag in ADAPT_CHECK_TAGS:
+        folder = ctx.layout.adapt_check(tag)
+        if folder.is_dir():
+            adopted = adopt_finished(ctx, plan.entries, folder)
+            if adopted:
+                log.info("Took over %d depth map%s of adapt's check (%s: same weights and "
+                         "settings).", len(adopted), "" if len(adopted) == 1 else "s", folder)
 
 
 def _summary_dict(summary: RunSummary, seconds: float) -> dict[str, Any]:
@@ -417,12 +438,12 @@ def _check_adapted(scene: Scene, out_dir: Path, result, config, weights: Path | 
                           "observations": report.overall.observations,
                           "seconds": round(time.monotonic() - started, 1)}
     if not scores["after"] > scores["before"]:
-        rejected = Path(result.path).with_name("adapted_rejected.pt")
+        rejected = OutputLayout(out_dir).rejected_weights
         Path(result.path).replace(rejected)
         result.kept, result.path = False, None
         log.info("The adapted weights scored %.3f at the depth stage's resolution against "
                  "%.3f before: not kept (%s).", scores["after"], scores["before"], rejected)
-    atomic_write_text(out_dir / "adapt.json", result.to_json())
+    atomic_write_text(OutputLayout(out_dir).adapt_record, result.to_json())
 
 
 def fuse_maps(project: Path, out_dir: Path, config=None, *, images: Path | None = None,

@@ -20,13 +20,15 @@ from aacvp_cli import __version__
 from aacvp_cli.errors import AacvpError
 from aacvp_cli.inference.predict import DepthPrediction
 from aacvp_cli.inference.preview import write_preview
+from aacvp_cli.io.atomic import atomic_write_bytes
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm, write_pfm
 from aacvp_cli.io.run_json import RunRecord
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RunRecord", "config_hash", "outputs_complete", "versions", "write_outputs"]
+__all__ = ["RunRecord", "config_hash", "copy_outputs", "outputs_complete", "versions",
+           "write_outputs"]
 
 
 def write_outputs(layout: OutputLayout, name: str, prediction: DepthPrediction,
@@ -39,6 +41,16 @@ def write_outputs(layout: OutputLayout, name: str, prediction: DepthPrediction,
     write_pfm(paths[0], prediction.confidence)
     write_preview(paths[1], prediction.depth, prediction.confidence, depth_range, name)
     write_pfm(paths[2], prediction.depth)
+    return paths
+
+
+def copy_outputs(source: OutputLayout, target: OutputLayout, name: str) -> list[Path]:
+    """Copy confidence, preview and depth of ``name`` from ``source`` to ``target``, each
+    atomically and the depth map last (as :func:`write_outputs`); returns the target paths."""
+    paths = []
+    for path_of in (OutputLayout.confidence, OutputLayout.preview, OutputLayout.depth):
+        atomic_write_bytes(path_of(target, name), path_of(source, name).read_bytes())
+        paths.append(path_of(target, name))
     return paths
 
 

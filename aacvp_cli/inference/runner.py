@@ -30,10 +30,15 @@ from aacvp_cli.inference.engine import (
     release_memory,
 )
 from aacvp_cli.inference.images import load_processed_image
-from aacvp_cli.inference.outputs import RunRecord, outputs_complete, write_outputs
+from aacvp_cli.inference.outputs import (
+    RunRecord,
+    copy_outputs,
+    outputs_complete,
+    write_outputs,
+)
 from aacvp_cli.inference.predict import DepthPrediction, ViewInput, predict_depth
 from aacvp_cli.io.layout import OutputLayout
-from aacvp_cli.io.views_json import ProcessedGrid, ReferenceEntry
+from aacvp_cli.io.views_json import ProcessedGrid, ReferenceEntry, read_views_json
 from aacvp_cli.scene.model import Scene
 
 log = logging.getLogger(__name__)
@@ -251,6 +256,39 @@ def already_done(ctx: RunContext, entry: ReferenceEntry) -> bool:
         return False
     grid = _size_of(entry)
     return outputs_complete(ctx.layout, entry.name, (grid.width, grid.height))
+
+
+def adopt_finished(ctx: RunContext, entries: list[ReferenceEntry], source_root: Path) -> list[str]:
+    """Take over the outputs of ``entries`` that the run folder ``source_root`` finished with
+    this run's configuration hash (the same weights and settings), with the same sources and
+    depth range, and that read back whole, unless this run has them already: they are copied
+    into this run and recorded in its ``run.json`` with ``adopted_from``. Returns their names.
+
+    Used for adapt's check (``OUT/adapt_check/...``), whose depth maps of the validation
+    references are those the depth stage would compute with the same weights.
+    """
+    source = OutputLayout(Path(source_root))
+    record = RunRecord(source.run_json, quiet=True)
+    if not source.views_json.is_file() or record.config_hash != ctx.digest:
+        return []
+    planned = read_views_json(source.views_json)
+    adopted = []
+    for entry in entries:
+        before = planned.by_name(entry.name)
+        if (before is None or not record.finished_with(entry.name, ctx.digest)
+                or already_done(ctx, entry)
+                or [s.image_id for s in before.sources] != [s.image_id for s in entry.sources]
+                or not np.allclose(before.depth_range, entry.depth_range, rtol=1e-9)):
+            continue
+        grid = _size_of(entry)
+        if not outputs_complete(source, entry.name, (grid.width, grid.height)):
+            continue
+        paths = copy_outputs(source, ctx.layout, entry.name)
+        info = {**record.references[entry.name], "adopted_from": str(source.root),
+                "paths": [str(p.relative_to(ctx.layout.root)) for p in paths]}
+        ctx.record.finish_reference(entry.name, info)
+        adopted.append(entry.name)
+    return adopted
 
 
 def _size_of(entry: ReferenceEntry) -> ProcessedGrid:

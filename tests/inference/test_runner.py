@@ -24,7 +24,7 @@ from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm
 from aacvp_cli.io.views_json import read_views_json
 from aacvp_cli.scene.colmap import load_scene
-from tests.inference.helpers import interrupt_second_reference
+from tests.inference.helpers import interrupt_second_reference, random_checkpoint
 
 SMALL = InferenceConfig(max_size=96, threads=1, device="cpu")
 
@@ -167,3 +167,26 @@ def test_plan_failures_do_not_stop_the_other_references(project, weights, monkey
     assert set(summary.failed) == {"0000.jpg", "0001.jpg"} == summary.input_failures
     assert "no source view" in summary.failed["0001.jpg"]
     assert summary.done == ["0002.jpg"]
+
+
+def test_maps_of_adapts_check_are_taken_over_only_with_the_same_weights_and_settings(
+        project, weights, tmp_path):
+    root = project / "aacvp"
+    check = OutputLayout(root).adapt_check("after")
+    assert _run(project, [0, 1], weights, out=check).done == ["0000.jpg", "0001.jpg"]
+    taken = _run(project, [0, 1, 2], weights, out=root)
+    assert sorted(taken.skipped) == ["0000.jpg", "0001.jpg"] and taken.done == ["0002.jpg"]
+    layout, source = OutputLayout(root), OutputLayout(check)
+    for name in ("0000.jpg", "0001.jpg"):
+        assert layout.depth(name).read_bytes() == source.depth(name).read_bytes()
+        assert layout.confidence(name).is_file() and layout.preview(name).is_file()
+    record = json.loads(layout.run_json.read_text())
+    assert record["references"]["0000.jpg"]["adopted_from"] == str(check)
+    assert "adopted_from" not in record["references"]["0002.jpg"]
+    # other settings (a different hash) or other weights: computed, not taken over
+    other = project / "other_run"
+    _run(project, [0], weights, out=OutputLayout(other).adapt_check("before"))
+    changed = _run(project, [0], weights, dataclasses.replace(SMALL, num_src=2), out=other)
+    assert changed.done == ["0000.jpg"]
+    other_weights = random_checkpoint(tmp_path / "other.pt", seed=1)
+    assert _run(project, [1], other_weights, out=root).done == ["0001.jpg"]
