@@ -59,6 +59,26 @@ class OutputLayout:
     def filtered_depth(self, name: str) -> Path:
         return self.filtered_dir / f"{name}.pfm"
 
+    @property
+    def adapted_weights(self) -> Path:
+        """``aacvp adapt``'s weights, written only when they validated better."""
+        return self.root / "adapted.pt"
+
+    @property
+    def rejected_weights(self) -> Path:
+        """Adapted weights that won at the training resolution but lost adapt's depth check."""
+        return self.root / "adapted_rejected.pt"
+
+    @property
+    def adapt_record(self) -> Path:
+        """What ``aacvp adapt`` did (``training.adapt.AdaptResult`` as JSON)."""
+        return self.root / "adapt.json"
+
+    @property
+    def adapt_state(self) -> Path:
+        """The resumable state of an adaptation (``aacvp adapt --resume``)."""
+        return self.root / "adapt_state.pt"
+
     def adapt_check(self, weights: str) -> Path:
         """The run folder of adapt's depth-resolution check with ``weights`` (``before`` /
         ``after``)."""

@@ -41,6 +41,7 @@ from aacvp_cli.data.sparse_projects import held_out_split, sparse_project_arrays
 from aacvp_cli.errors import InputError
 from aacvp_cli.inference.images import auto_levels
 from aacvp_cli.io.atomic import atomic_write_text
+from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.network.checkpoint import (
     DEFAULT_WEIGHTS,
     file_sha256,
@@ -61,8 +62,6 @@ MIN_HELD_OUT = 100
 VALIDATION_REFERENCES = 12
 #: Most pyramid levels of a training crop taken at the depth stage's resolution.
 DEPTH_SCALE_LEVELS = 2
-#: The resumable state of an adaptation, in its output folder.
-STATE_NAME = "adapt_state.pt"
 
 
 @dataclass
@@ -271,7 +270,7 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
         depth_cfg = replace(
             train_cfg, levels=depth_levels(prepared.depth_arrays["images"].shape[1]))
     weights_sha = file_sha256(weights)
-    state_path = out_dir / STATE_NAME
+    state_path = OutputLayout(out_dir).adapt_state
     saved = _load_state(state_path, weights_sha, cfg) if resume else None
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
@@ -351,10 +350,10 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
         config={**asdict(cfg), "size": list(cfg.size)})
     if kept:
         model.load_state_dict(best_state)
-        path = out_dir / "adapted.pt"
+        path = OutputLayout(out_dir).adapted_weights
         save_checkpoint(path, model, {"adapt": json.loads(result.to_json()),
                                       "iteration": payload.get("iteration"),
                                       "init_iterations": payload.get("init_iterations")})
         result.path = str(path)
-    atomic_write_text(out_dir / "adapt.json", result.to_json())
+    atomic_write_text(OutputLayout(out_dir).adapt_record, result.to_json())
     return result

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from aacvp_cli.data.synthetic import generate_scene, write_colmap_project
+from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.network.checkpoint import load_model
 from aacvp_cli.training import adapt as adapt_module
 from aacvp_cli.training.adapt import AdaptConfig, adapt
@@ -71,7 +72,7 @@ def test_an_interrupted_adaptation_resumes_where_it_stopped(project, weights, tm
             raise KeyboardInterrupt
 
     first = adapt(project, out, _cfg(minutes=5.0), weights=weights, on_step=stop_at_three)
-    assert first.iterations == 3 and (out / adapt_module.STATE_NAME).is_file()
+    assert first.iterations == 3 and OutputLayout(out).adapt_state.is_file()
     seen = []
     resumed = adapt(project, out, _cfg(minutes=5.0), weights=weights, resume=True,
                     on_step=lambda info: seen.append(info["iteration"]) or (
@@ -120,6 +121,14 @@ def test_the_depth_stage_check_decides_whether_the_adapted_weights_are_kept(
     record = json.loads((out / "adapt.json").read_text())
     assert record["kept"] is kept and record["depth_check"]["before"] == 0.5
     assert record["depth_check"]["after"] == after and record["after"] == 0.3
+    # the depth stage with the chosen weights takes the check's maps over instead of redoing them
+    from aacvp_cli.config import InferenceConfig
+
+    chosen = out / "adapted.pt" if kept else weights
+    summary = pipeline.depth_maps(scene, out, None, InferenceConfig(
+        device="cpu", threads=1, precision="fp32"), chosen)
+    assert sorted(summary.skipped) == sorted(result.validation_references)
+    assert len(summary.done) + len(summary.skipped) == len(scene.views)
 
 
 def test_no_depth_check_keeps_what_the_training_resolution_chose(project, weights, tmp_path,
