@@ -19,43 +19,30 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from aacvp_cli.evaluation.sparse import check_view, map_camera, observation_rows  # noqa: E402
+from aacvp_cli.evaluation.maps import read_depth  # noqa: E402
+from aacvp_cli.evaluation.sparse import check_scene  # noqa: E402
 from aacvp_cli.io.layout import OutputLayout  # noqa: E402
-from aacvp_cli.io.pfm import read_pfm  # noqa: E402
 from aacvp_cli.scene.colmap import load_scene  # noqa: E402
-
-
-def map_errors(scene, path_of, keep: np.ndarray | None = None):
-    """Per view with a map, ``(depth, observations, rel)``: the map (H, W), the number of its
-    image's sparse observations (of points in ``keep``, (N,) bool over ``scene.points``, when
-    given) and the relative depth error at those that land on a labelled pixel."""
-    for view, rows in zip(scene.views, observation_rows(scene), strict=True):
-        path = path_of(view.name)
-        if not path.is_file():
-            continue
-        if keep is not None:
-            rows = rows[keep[rows]]
-        depth = np.nan_to_num(read_pfm(path)).clip(min=0)
-        item = check_view(view.name, depth, map_camera(view, None, depth.shape),
-                          view.cam_from_world, scene.points[rows])
-        yield depth, item.observations, item.rel
 
 
 def label_quality(project: Path, run: Path) -> dict[str, dict[str, float]]:
     """Per map kind (``depth``, ``filtered``): labelled pixel share, point coverage, within
-    1 % and 5 % (shares of the points that land on a label)."""
+    1 % and 5 % (shares of the points that land on a label), by ``evaluation.sparse``'s
+    check of the maps of that kind."""
     scene = load_scene(project, out_dir=run, check_images=False)
     layout = OutputLayout(run)
     out = {}
     for kind, path_of in (("depth", layout.depth), ("filtered", layout.filtered_depth)):
-        pixels = labelled = points = 0
-        rel = []
-        for depth, observations, errors in map_errors(scene, path_of):
+        maps = {v.name: path_of(v.name) for v in scene.views if path_of(v.name).is_file()}
+        report = check_scene(scene, run, maps=maps, skip_missing=True)
+        pixels = labelled = 0
+        for path in maps.values():
+            depth = read_depth(path)
             pixels += depth.size
             labelled += int((depth > 0).sum())
-            points += observations
-            rel.append(errors)
+        rel = [item.rel for item in report.images]
         rel = np.concatenate(rel) if rel else np.zeros(0)
+        points = sum(item.observations for item in report.images)
         out[kind] = {"labelled": labelled / max(pixels, 1), "coverage": rel.size / max(points, 1),
                      "within_1": float((rel < 0.01).mean()) if rel.size else float("nan"),
                      "within_5": float((rel < 0.05).mean()) if rel.size else float("nan")}
