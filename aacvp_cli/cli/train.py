@@ -104,6 +104,10 @@ def train_command(
         "--source-weights/--mean-sources", help="Weight each source per pixel in the cost "
         "volume by a small learned network (starts as the plain mean when --init has none).")
     ] = TRAIN.network.source_weights,
+    channels_last: Annotated[bool, typer.Option(
+        "--channels-last/--no-channels-last", help="NHWC features and NDHWC cost volumes in "
+        "training (a memory layout: the same results, faster where oneDNN favours it; see "
+        "benchmarks/bench_train.py).")] = TRAIN.channels_last,
     keep_checkpoints: Annotated[bool, typer.Option(
         "--keep-checkpoints", help="Keep every validated checkpoint (iter_NNNNNN.pt).")
     ] = TRAIN.keep_checkpoints,
@@ -122,7 +126,7 @@ def train_command(
         seed=seed, device=device, train_scenes=scenes, object_scenes=object_scenes,
         max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
-        coarse_ce=coarse_ce, min_visible=min_visible,
+        coarse_ce=coarse_ce, min_visible=min_visible, channels_last=channels_last,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
         network=_network(coarse_spacing, level_norms, source_weights),

@@ -50,6 +50,7 @@ class TrainConfig:
     gt_tolerance: float = GT_BLOCK_TOLERANCE  # coarse ground truth: 2x2 blocks within this
     min_visible: int = 0  # dense ground truth only where that many sources see it (0: all)
     coarse_ce: float = 0.0  # weight of the coarse planes' cross-entropy (losses.py; 0: off)
+    channels_last: bool = False  # NHWC features and NDHWC cost volumes (memory layout only)
 
     def __post_init__(self):
         if not 0.0 <= self.real_share <= 1.0:

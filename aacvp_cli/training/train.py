@@ -114,6 +114,7 @@ class Trainer:
         self.device = torch.device(cfg.device)
         self.model = AACVPMVSNet(cfg.network).to(self.device).train()
         self.model.amp_dtype = resolve_precision(cfg.precision, self.device)
+        self.model.channels_last = cfg.channels_last
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         milestones = [int(f * cfg.iterations) for f in cfg.lr_milestones]
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(

@@ -187,3 +187,29 @@ def test_init_without_source_weights_starts_a_source_weight_run_as_the_plain_mea
     cfg = TrainConfig(out_dir=tmp_path, cache_dir=tmp_path, init_weights=tmp_path / "weighted.pt")
     with pytest.raises(InputError, match="cannot start this run"):
         Trainer(cfg)
+
+
+def test_channels_last_trains_the_same_step(tmp_path):
+    """--channels-last changes the memory layout only: same loss and same gradients."""
+    import dataclasses
+
+    from aacvp_cli.data.datasets import cache_scene
+
+    cfg = dataclasses.replace(_config(tmp_path, 5), size=(64, 48), batch_size=2)
+    for seed in range(2):
+        cache_scene(cfg.cache_dir, seed, 3, (64, 48))
+    results = []
+    for channels_last in (False, True):
+        torch.manual_seed(0)
+        trainer = Trainer(dataclasses.replace(cfg, channels_last=channels_last))
+        assert trainer.model.channels_last is channels_last
+        trainer.refresh_scenes()
+        loss = trainer.step()["loss"]
+        grads = {k: p.grad.clone() for k, p in trainer.model.named_parameters()
+                 if p.grad is not None}
+        results.append((loss, grads))
+    (loss_a, grads_a), (loss_b, grads_b) = results
+    assert loss_a == pytest.approx(loss_b, rel=1e-4) and grads_a.keys() == grads_b.keys()
+    for key, grad in grads_a.items():  # float rounding differs with the layout: compare shapes
+        cosine = torch.nn.functional.cosine_similarity(grad.flatten(), grads_b[key].flatten(), 0)
+        assert cosine > 0.999, key

@@ -1,0 +1,95 @@
+"""Seconds per training iteration on this machine, per precision and memory layout.
+
+Run: ``python benchmarks/bench_train.py [--threads 2] [--steps 6] [--out FILE]``. Each variant
+runs in its own subprocess: the session-10 control recipe's iteration (``aacvp train`` with
+batch 4, 160x128, 3 views, 1 residual level, from the shipped weights, Adam) on a small cache
+of clutter scenes generated once into ``cache/bench_train``, the median of ``--steps``
+iterations after two warm-up steps. Variants: fp32 and (where the CPU runs it natively) bf16,
+each with NCHW / NCDHW tensors and with channels-last features and cost volumes
+(``--channels-last`` of ``aacvp train``). Prints a markdown table with iterations and samples
+per hour; the header names the CPU and its bf16 / AMX flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+from datetime import date
+from pathlib import Path
+
+import torch
+from machine import cpu_flags, cpu_name
+
+from aacvp_cli.data.datasets import cache_scene
+from aacvp_cli.network.checkpoint import DEFAULT_WEIGHTS
+from aacvp_cli.network.fast_inference import bf16_native
+from aacvp_cli.training.train import TrainConfig, Trainer
+
+CACHE = Path("cache/bench_train")
+SCENES = 6
+BATCH = 4
+
+
+def case(precision: str, channels_last: bool, steps: int) -> dict:
+    """Median seconds of ``steps`` training iterations (after two warm-up iterations)."""
+    for seed in range(SCENES):
+        cache_scene(CACHE, seed, 8, (160, 128))
+    cfg = TrainConfig(out_dir=Path("/tmp/aacvp_bench_train"), cache_dir=CACHE,
+                      iterations=10**6, batch_size=BATCH, lr=2.5e-4, precision=precision,
+                      init_weights=DEFAULT_WEIGHTS, channels_last=channels_last)
+    trainer = Trainer(cfg)
+    trainer.refresh_scenes()
+    seconds = [trainer.step()["seconds"] for _ in range(steps + 2)][2:]
+    return {"median": statistics.median(seconds), "min": min(seconds)}
+
+
+def run_case(precision: str, channels_last: bool, threads: int, steps: int) -> dict:
+    cmd = [sys.executable, __file__, "--case", f"{precision}:{int(channels_last)}",
+           "--threads", str(threads), "--steps", str(steps)]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def report(threads: int, steps: int) -> str:
+    precisions = ["fp32", "bf16"] if bf16_native("cpu") else ["fp32"]
+    lines = [f"## Training iterations ({date.today()})", "",
+             f"CPU: {cpu_name(fallback='unknown CPU')} ({cpu_flags()}), {threads} threads, "
+             f"torch {torch.__version__}; load average {os.getloadavg()[0]:.1f} at the start. "
+             f"Batch {BATCH}, 160x128, 3 views, 1 residual level; median of {steps} "
+             "iterations after two warm-up ones.", "",
+             "| precision | layout | s / iteration (median) | fastest | iterations / hour | "
+             "samples / hour |", "|---|---|---|---|---|---|"]
+    for precision in precisions:
+        for channels_last in (False, True):
+            r = run_case(precision, channels_last, threads, steps)
+            layout = "channels-last" if channels_last else "NCHW / NCDHW"
+            lines.append(f"| {precision} | {layout} | {r['median']:.2f} | {r['min']:.2f} | "
+                         f"{3600 / r['median']:.0f} | {BATCH * 3600 / r['median']:.0f} |")
+            print(lines[-1], flush=True)
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=6)
+    parser.add_argument("--case", help="internal: PRECISION:CHANNELS_LAST, prints its JSON")
+    parser.add_argument("--out", type=Path, help="also write the markdown table here")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.case:
+        precision, channels_last = args.case.split(":")
+        print(json.dumps(case(precision, channels_last == "1", args.steps)))
+        return
+    text = report(args.threads, args.steps)
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
