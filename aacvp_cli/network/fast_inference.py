@@ -16,6 +16,7 @@ import platform
 
 import torch
 
+from aacvp_cli.errors import InputError
 from aacvp_cli.network import cpu_kernels
 from aacvp_cli.network.fast_layers import swap_fast_layers
 from aacvp_cli.network.model import AACVPMVSNet
@@ -40,14 +41,31 @@ def bf16_native(device: torch.device | str) -> bool:
     return bool(check is not None and check())
 
 
+def bf16_supported(device: torch.device | str) -> bool:
+    """Whether ``device`` runs bfloat16 convolutions at all, natively or (oneDNN on plain
+    AVX-512) emulated; a CPU with AVX2 only does not (oneDNN refuses them)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return bf16_native(device)
+    if device.type != "cpu" or not torch.backends.mkldnn.is_available():
+        return device.type != "cpu"
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(check is None or check())
+
+
 def resolve_precision(precision: str, device: torch.device | str) -> torch.dtype | None:
     """``amp_dtype`` for a precision name: ``bf16`` -> bfloat16, ``fp32`` -> None, ``auto`` ->
-    bfloat16 where ``bf16_native(device)``, else None.
+    bfloat16 where ``bf16_native(device)``, else None. ``InputError`` for ``bf16`` on a device
+    that cannot run it (``bf16_supported``).
     """
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, not {precision!r}")
     if precision == "auto":
         precision = "bf16" if bf16_native(device) else "fp32"
+    if precision == "bf16" and not bf16_supported(device):
+        raise InputError(f"--precision bf16 needs a device that runs bfloat16 (on the CPU: "
+                         f"AVX-512 or AVX-NE-CONVERT); this {torch.device(device).type} does "
+                         "not: use --precision auto or fp32.")
     return torch.bfloat16 if precision == "bf16" else None
 
 

@@ -9,7 +9,12 @@ from aacvp_cli.network import cpu_kernels
 from aacvp_cli.network.attention import LocalSelfAttention
 from aacvp_cli.network.checkpoint import save_checkpoint
 from aacvp_cli.network.cost_volume import group_correlation
-from aacvp_cli.network.fast_inference import bf16_native, prepare_for_inference
+from aacvp_cli.network.fast_inference import (
+    bf16_native,
+    bf16_supported,
+    prepare_for_inference,
+    resolve_precision,
+)
 from aacvp_cli.network.fast_layers import (
     FastCostRegularizer,
     FastLocalSelfAttention,
@@ -79,6 +84,8 @@ def test_prepared_fp32_model_matches_the_eval_model():
     assert "regularizer.conv0.0.weight" in ours and "features.attention.rel_row" in ours
 
 
+@pytest.mark.skipif(not bf16_supported("cpu"), reason="this CPU's oneDNN runs no bfloat16 "
+                    "convolutions (AVX2 only)")
 def test_bf16_inference_stays_close_to_fp32():
     model = _model()
     fp32 = prepare_for_inference(model, "cpu", "fp32")
@@ -114,3 +121,14 @@ def test_precision_auto_and_errors():
 def test_a_prepared_model_is_not_saved_as_a_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="prepared for inference"):
         save_checkpoint(tmp_path / "w.pt", prepare_for_inference(AACVPMVSNet(), "cpu", "fp32"))
+
+
+def test_bf16_where_the_device_cannot_run_it_is_an_input_error(monkeypatch):
+    from aacvp_cli.errors import InputError
+    from aacvp_cli.network import fast_inference
+
+    monkeypatch.setattr(fast_inference, "bf16_supported", lambda device: False)
+    monkeypatch.setattr(fast_inference, "bf16_native", lambda device: False)
+    with pytest.raises(InputError, match="--precision bf16"):
+        resolve_precision("bf16", "cpu")
+    assert resolve_precision("auto", "cpu") is None and resolve_precision("fp32", "cpu") is None
