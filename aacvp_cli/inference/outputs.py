@@ -27,8 +27,8 @@ from aacvp_cli.io.run_json import RunRecord
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RunRecord", "config_hash", "copy_outputs", "outputs_complete", "versions",
-           "write_outputs"]
+__all__ = ["RunRecord", "config_hash", "copy_outputs", "output_paths", "outputs_complete",
+           "versions", "write_outputs"]
 
 
 def write_outputs(layout: OutputLayout, name: str, prediction: DepthPrediction,
@@ -37,20 +37,24 @@ def write_outputs(layout: OutputLayout, name: str, prediction: DepthPrediction,
 
     The depth map is written last, so a depth file on disk means the others are there too.
     """
-    paths = [layout.confidence(name), layout.preview(name), layout.depth(name)]
+    paths = output_paths(layout, name)
     write_pfm(paths[0], prediction.confidence)
     write_preview(paths[1], prediction.depth, prediction.confidence, depth_range, name)
     write_pfm(paths[2], prediction.depth)
     return paths
 
 
+def output_paths(layout: OutputLayout, name: str) -> list[Path]:
+    """Confidence, preview and depth of ``name``: the order they are written in (depth last)."""
+    return [layout.confidence(name), layout.preview(name), layout.depth(name)]
+
+
 def copy_outputs(source: OutputLayout, target: OutputLayout, name: str) -> list[Path]:
-    """Copy confidence, preview and depth of ``name`` from ``source`` to ``target``, each
-    atomically and the depth map last (as :func:`write_outputs`); returns the target paths."""
-    paths = []
-    for path_of in (OutputLayout.confidence, OutputLayout.preview, OutputLayout.depth):
-        atomic_write_bytes(path_of(target, name), path_of(source, name).read_bytes())
-        paths.append(path_of(target, name))
+    """Copy the outputs of ``name`` from ``source`` to ``target``, each atomically and in
+    :func:`output_paths`' order (depth last, as :func:`write_outputs`); returns their paths."""
+    paths = output_paths(target, name)
+    for src, dst in zip(output_paths(source, name), paths, strict=True):
+        atomic_write_bytes(dst, src.read_bytes())
     return paths
 
 

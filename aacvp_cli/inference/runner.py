@@ -276,9 +276,9 @@ def adopt_finished(ctx: RunContext, entries: list[ReferenceEntry], source_root: 
     for entry in entries:
         before = planned.by_name(entry.name)
         if (before is None or not record.finished_with(entry.name, ctx.digest)
-                or already_done(ctx, entry)
                 or [s.image_id for s in before.sources] != [s.image_id for s in entry.sources]
-                or not np.allclose(before.depth_range, entry.depth_range, rtol=1e-9)):
+                or not np.allclose(before.depth_range, entry.depth_range, rtol=1e-9)
+                or already_done(ctx, entry)):  # the records first, the files last
             continue
         grid = _size_of(entry)
         if not outputs_complete(source, entry.name, (grid.width, grid.height)):

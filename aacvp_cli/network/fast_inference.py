@@ -47,10 +47,10 @@ def bf16_supported(device: torch.device | str) -> bool:
     device = torch.device(device)
     if device.type == "cuda":
         return bf16_native(device)
-    if device.type != "cpu" or not torch.backends.mkldnn.is_available():
-        return device.type != "cpu"
+    if device.type != "cpu":
+        return True
     check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
-    return bool(check is None or check())
+    return torch.backends.mkldnn.is_available() and bool(check is None or check())
 
 
 def resolve_precision(precision: str, device: torch.device | str) -> torch.dtype | None:
