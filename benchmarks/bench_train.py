@@ -5,9 +5,12 @@ runs in its own subprocess: the session-10 control recipe's iteration (``aacvp t
 batch 4, 160x128, 3 views, 1 residual level, from the shipped weights, Adam) on a small cache
 of clutter scenes generated once into ``cache/bench_train``, the median of ``--steps``
 iterations after two warm-up steps. Variants: fp32 and (where the CPU runs it natively) bf16,
-each with NCHW / NCDHW tensors and with channels-last features and cost volumes
-(``--channels-last`` of ``aacvp train``). Prints a markdown table with iterations and samples
-per hour; the header names the CPU and its bf16 / AMX flags.
+each in the memory layouts of ``aacvp train --layout``: ``ncdhw`` (PyTorch's default),
+``volumes`` (NDHWC cost volumes, NCHW features) and ``all`` (NHWC features too). Prints a
+markdown table with iterations and samples per hour; the header names the CPU and its bf16 /
+AMX flags. ``--interleaved``: the layouts in one process instead, taking turns step by step
+on the same batches (each layout's trainer draws the same samples), so that a machine whose
+speed drifts affects all of them alike.
 """
 
 from __future__ import annotations
@@ -32,23 +35,48 @@ from aacvp_cli.training.train import TrainConfig, Trainer
 CACHE = Path("cache/bench_train")
 SCENES = 6
 BATCH = 4
+LAYOUTS = ("ncdhw", "volumes", "all")
 
 
-def case(precision: str, channels_last: bool, steps: int) -> dict:
+def case(precision: str, layout: str, steps: int) -> dict:
     """Median seconds of ``steps`` training iterations (after two warm-up iterations)."""
     for seed in range(SCENES):
         cache_scene(CACHE, seed, 8, (160, 128))
     cfg = TrainConfig(out_dir=Path("/tmp/aacvp_bench_train"), cache_dir=CACHE,
                       iterations=10**6, batch_size=BATCH, lr=2.5e-4, precision=precision,
-                      init_weights=DEFAULT_WEIGHTS, channels_last=channels_last)
+                      init_weights=DEFAULT_WEIGHTS, layout=layout)
     trainer = Trainer(cfg)
     trainer.refresh_scenes()
     seconds = [trainer.step()["seconds"] for _ in range(steps + 2)][2:]
     return {"median": statistics.median(seconds), "min": min(seconds)}
 
 
-def run_case(precision: str, channels_last: bool, threads: int, steps: int) -> dict:
-    cmd = [sys.executable, __file__, "--case", f"{precision}:{int(channels_last)}",
+def interleaved(precision: str, steps: int) -> str:
+    """The layouts' trainers stepping in turn; a markdown table of their medians."""
+    trainers = {}
+    for layout in LAYOUTS:
+        for seed in range(SCENES):
+            cache_scene(CACHE, seed, 8, (160, 128))
+        cfg = TrainConfig(out_dir=Path("/tmp/aacvp_bench_train"), cache_dir=CACHE,
+                          iterations=10**6, batch_size=BATCH, lr=2.5e-4, precision=precision,
+                          init_weights=DEFAULT_WEIGHTS, layout=layout)
+        trainers[layout] = Trainer(cfg)
+        trainers[layout].refresh_scenes()
+    seconds = {layout: [] for layout in LAYOUTS}
+    for step in range(steps + 1):
+        for layout, trainer in trainers.items():
+            took = trainer.step()["seconds"]
+            if step:  # the first round warms up
+                seconds[layout].append(took)
+    lines = [f"Interleaved, {precision}, median of {steps} turns after one warm-up turn:", "",
+             "| layout | s / iteration (median) | fastest |", "|---|---|---|"]
+    lines += [f"| {layout} | {statistics.median(s):.2f} | {min(s):.2f} |"
+              for layout, s in seconds.items()]
+    return "\n".join(lines) + "\n"
+
+
+def run_case(precision: str, layout: str, threads: int, steps: int) -> dict:
+    cmd = [sys.executable, __file__, "--case", f"{precision}:{layout}",
            "--threads", str(threads), "--steps", str(steps)]
     done = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -64,9 +92,8 @@ def report(threads: int, steps: int) -> str:
              "| precision | layout | s / iteration (median) | fastest | iterations / hour | "
              "samples / hour |", "|---|---|---|---|---|---|"]
     for precision in precisions:
-        for channels_last in (False, True):
-            r = run_case(precision, channels_last, threads, steps)
-            layout = "channels-last" if channels_last else "NCHW / NCDHW"
+        for layout in LAYOUTS:
+            r = run_case(precision, layout, threads, steps)
             lines.append(f"| {precision} | {layout} | {r['median']:.2f} | {r['min']:.2f} | "
                          f"{3600 / r['median']:.0f} | {BATCH * 3600 / r['median']:.0f} |")
             print(lines[-1], flush=True)
@@ -77,15 +104,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=6)
-    parser.add_argument("--case", help="internal: PRECISION:CHANNELS_LAST, prints its JSON")
+    parser.add_argument("--case", help="internal: PRECISION:LAYOUT, prints its JSON")
+    parser.add_argument("--interleaved", metavar="PRECISION",
+                        help="the layouts taking turns in one process (fp32 or bf16)")
     parser.add_argument("--out", type=Path, help="also write the markdown table here")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.case:
-        precision, channels_last = args.case.split(":")
-        print(json.dumps(case(precision, channels_last == "1", args.steps)))
+        precision, layout = args.case.split(":")
+        print(json.dumps(case(precision, layout, args.steps)))
         return
-    text = report(args.threads, args.steps)
+    text = (interleaved(args.interleaved, args.steps) if args.interleaved
+            else report(args.threads, args.steps))
     print(text)
     if args.out:
         args.out.write_text(text)

@@ -104,10 +104,10 @@ def train_command(
         "--source-weights/--mean-sources", help="Weight each source per pixel in the cost "
         "volume by a small learned network (starts as the plain mean when --init has none).")
     ] = TRAIN.network.source_weights,
-    channels_last: Annotated[bool, typer.Option(
-        "--channels-last/--no-channels-last", help="NHWC features and NDHWC cost volumes in "
-        "training (a memory layout: the same results, faster where oneDNN favours it; see "
-        "benchmarks/bench_train.py).")] = TRAIN.channels_last,
+    layout: Annotated[str, typer.Option(
+        "--layout", help="Memory layout (the same results): auto, ncdhw, volumes (NDHWC cost "
+        "volumes) or all (NHWC features too); auto is volumes in float32 on the CPU, where it "
+        "is measured fastest (benchmarks/bench_train.py), else ncdhw.")] = TRAIN.layout,
     keep_checkpoints: Annotated[bool, typer.Option(
         "--keep-checkpoints", help="Keep every validated checkpoint (iter_NNNNNN.pt).")
     ] = TRAIN.keep_checkpoints,
@@ -126,7 +126,7 @@ def train_command(
         seed=seed, device=device, train_scenes=scenes, object_scenes=object_scenes,
         max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
-        coarse_ce=coarse_ce, min_visible=min_visible, channels_last=channels_last,
+        coarse_ce=coarse_ce, min_visible=min_visible, layout=layout,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
         network=_network(coarse_spacing, level_norms, source_weights),

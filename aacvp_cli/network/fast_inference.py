@@ -106,6 +106,7 @@ def prepare_for_inference(
     model.to(device)
     model.amp_dtype = resolve_precision(precision, device)
     model.channels_last = device.type == "cpu" if channels_last is None else channels_last
+    model.volumes_channels_last = model.channels_last
     if model.channels_last:
         model.features.convs.to(memory_format=torch.channels_last)  # not the attention
         for regularizer in regularizers:

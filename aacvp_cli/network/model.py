@@ -94,8 +94,17 @@ class AACVPMVSNet(nn.Module):
                                  if self.config.source_weights else None)
         self.amp_dtype: torch.dtype | None = None  # e.g. torch.bfloat16 for fast CPU inference
         # Inference-only knobs (see network/fast_inference.py); not weights, not in the state dict.
-        self.channels_last = False  # NHWC features, NDHWC cost volumes
+        self.channels_last = False  # NHWC features (the 2D convolutions)
+        self.volumes_channels_last = False  # NDHWC cost volumes (the 3D U-Net)
         self.feature_chunk_pixels: int | None = FEATURE_CHUNK_PIXELS  # without autograd only
+
+    def set_layout(self, layout: str) -> None:
+        """Memory layout (the same results): ``ncdhw`` PyTorch's default, ``volumes`` NDHWC
+        cost volumes, ``all`` NHWC features as well (``training.config.LAYOUTS``)."""
+        if layout not in ("ncdhw", "volumes", "all"):
+            raise ValueError(f"unknown layout {layout!r}")
+        self.channels_last = layout == "all"
+        self.volumes_channels_last = layout in ("volumes", "all")
 
     def _autocast(self, device: torch.device):
         if self.amp_dtype is None:
@@ -136,7 +145,7 @@ class AACVPMVSNet(nn.Module):
             hypotheses, self.config.groups, self.config.cost_mode, inputs.offset,
             self.source_weighting,
         )
-        if getattr(self, "channels_last", False):
+        if getattr(self, "volumes_channels_last", False):
             volume = volume.contiguous(memory_format=torch.channels_last_3d)
         regularizer = self.regularizer
         if residual and self.config.level_norms:

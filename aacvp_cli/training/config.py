@@ -10,6 +10,11 @@ from aacvp_cli.config import NetworkConfig
 from aacvp_cli.errors import InputError
 
 LOSS_UNITS = ("planes", "relative", "range")
+#: Memory layouts of training (the same results): ``ncdhw`` PyTorch's default everywhere,
+#: ``volumes`` NDHWC cost volumes and 3D U-Net (features NCHW), ``all`` NHWC features too,
+#: ``auto`` ``volumes`` for float32 on the CPU (1.3x faster per iteration on an AVX2 EPYC,
+#: benchmarks/results_train.md), ``ncdhw`` elsewhere (bfloat16 and GPUs: not measured).
+LAYOUTS = ("auto", "ncdhw", "volumes", "all")
 #: Relative depth difference within a 2x2 block that still counts as one surface at the coarser
 #: level. 1 % dropped 45 % of coarse pixels of synthetic scenes (every slanted surface); real
 #: depth edges are larger than 5 % (94 % of coarse pixels survive it).
@@ -50,11 +55,12 @@ class TrainConfig:
     gt_tolerance: float = GT_BLOCK_TOLERANCE  # coarse ground truth: 2x2 blocks within this
     min_visible: int = 0  # dense ground truth only where that many sources see it (0: all)
     coarse_ce: float = 0.0  # weight of the coarse planes' cross-entropy (losses.py; 0: off)
-    channels_last: bool = False  # NHWC features and NDHWC cost volumes (memory layout only)
+    layout: str = "auto"  # memory layout, see LAYOUTS
 
     def __post_init__(self):
         if not 0.0 <= self.real_share <= 1.0:
             raise InputError(f"--real-share must be between 0 and 1, not {self.real_share}.")
+        check_layout(self.layout)
         if self.loss_units not in LOSS_UNITS:
             raise InputError(f"loss units must be one of {', '.join(LOSS_UNITS)}, "
                              f"not {self.loss_units!r}.")
@@ -64,6 +70,19 @@ class TrainConfig:
         data["out_dir"], data["cache_dir"] = str(self.out_dir), str(self.cache_dir)
         data["init_weights"] = str(self.init_weights) if self.init_weights else None
         return json.dumps(data, indent=2)
+
+
+def check_layout(layout: str) -> None:
+    if layout not in LAYOUTS:
+        raise InputError(f"--layout must be one of {', '.join(LAYOUTS)}, not {layout!r}.")
+
+
+def resolve_layout(layout: str, fp32: bool, device_type: str) -> str:
+    """``layout`` with ``auto`` replaced: ``volumes`` for float32 on the CPU, else ``ncdhw``."""
+    check_layout(layout)
+    if layout != "auto":
+        return layout
+    return "volumes" if fp32 and device_type == "cpu" else "ncdhw"
 
 
 @dataclass(frozen=True)
@@ -94,3 +113,4 @@ class AdaptConfig:
     pseudo_labels: str | None = None
     depth_check: bool = True
     depth_share: float = 0.0
+    layout: str = "auto"  # memory layout, see LAYOUTS

@@ -37,7 +37,7 @@ from aacvp_cli.errors import AacvpError, InputError
 from aacvp_cli.network.checkpoint import model_from_payload, read_checkpoint, save_checkpoint
 from aacvp_cli.network.fast_inference import resolve_precision
 from aacvp_cli.network.model import AACVPMVSNet
-from aacvp_cli.training.config import TrainConfig
+from aacvp_cli.training.config import TrainConfig, resolve_layout
 from aacvp_cli.training.losses import (
     depth_metrics,
     ground_truth_pyramid,
@@ -114,7 +114,8 @@ class Trainer:
         self.device = torch.device(cfg.device)
         self.model = AACVPMVSNet(cfg.network).to(self.device).train()
         self.model.amp_dtype = resolve_precision(cfg.precision, self.device)
-        self.model.channels_last = cfg.channels_last
+        self.model.set_layout(resolve_layout(cfg.layout, self.model.amp_dtype is None,
+                                             self.device.type))
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         milestones = [int(f * cfg.iterations) for f in cfg.lr_milestones]
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(

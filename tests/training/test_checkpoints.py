@@ -189,8 +189,8 @@ def test_init_without_source_weights_starts_a_source_weight_run_as_the_plain_mea
         Trainer(cfg)
 
 
-def test_channels_last_trains_the_same_step(tmp_path):
-    """--channels-last changes the memory layout only: same loss and same gradients."""
+def test_memory_layouts_train_the_same_step(tmp_path):
+    """--layout changes the memory layout only: same loss and same gradients."""
     import dataclasses
 
     from aacvp_cli.data.datasets import cache_scene
@@ -199,17 +199,31 @@ def test_channels_last_trains_the_same_step(tmp_path):
     for seed in range(2):
         cache_scene(cfg.cache_dir, seed, 3, (64, 48))
     results = []
-    for channels_last in (False, True):
+    for layout in ("ncdhw", "volumes", "all"):
         torch.manual_seed(0)
-        trainer = Trainer(dataclasses.replace(cfg, channels_last=channels_last))
-        assert trainer.model.channels_last is channels_last
+        trainer = Trainer(dataclasses.replace(cfg, layout=layout, precision="fp32"))
+        assert trainer.model.channels_last is (layout == "all")
+        assert trainer.model.volumes_channels_last is (layout != "ncdhw")
         trainer.refresh_scenes()
         loss = trainer.step()["loss"]
         grads = {k: p.grad.clone() for k, p in trainer.model.named_parameters()
                  if p.grad is not None}
         results.append((loss, grads))
-    (loss_a, grads_a), (loss_b, grads_b) = results
-    assert loss_a == pytest.approx(loss_b, rel=1e-4) and grads_a.keys() == grads_b.keys()
-    for key, grad in grads_a.items():  # float rounding differs with the layout: compare shapes
-        cosine = torch.nn.functional.cosine_similarity(grad.flatten(), grads_b[key].flatten(), 0)
-        assert cosine > 0.999, key
+    loss_a, grads_a = results[0]
+    for loss_b, grads_b in results[1:]:
+        assert loss_a == pytest.approx(loss_b, rel=1e-4) and grads_a.keys() == grads_b.keys()
+        for key, grad in grads_a.items():  # float rounding differs with the layout
+            cosine = torch.nn.functional.cosine_similarity(grad.flatten(),
+                                                           grads_b[key].flatten(), 0)
+            assert cosine > 0.999, key
+
+
+def test_auto_layout_is_channels_last_volumes_for_cpu_float32_only():
+    from aacvp_cli.training.config import resolve_layout
+
+    assert resolve_layout("auto", fp32=True, device_type="cpu") == "volumes"
+    assert resolve_layout("auto", fp32=False, device_type="cpu") == "ncdhw"
+    assert resolve_layout("auto", fp32=True, device_type="cuda") == "ncdhw"
+    assert resolve_layout("all", fp32=False, device_type="cpu") == "all"
+    with pytest.raises(InputError, match="--layout must be one of"):
+        resolve_layout("nhwc", fp32=True, device_type="cpu")
