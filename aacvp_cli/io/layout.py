@@ -65,6 +65,11 @@ class OutputLayout:
         return self.root / "adapted.pt"
 
     @property
+    def previous_weights(self) -> Path:
+        """An earlier adaptation's ``adapted.pt``, set aside when a new one starts here."""
+        return self.root / "adapted_previous.pt"
+
+    @property
     def rejected_weights(self) -> Path:
         """Adapted weights that won at the training resolution but lost adapt's depth check."""
         return self.root / "adapted_rejected.pt"

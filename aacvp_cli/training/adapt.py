@@ -51,7 +51,7 @@ from aacvp_cli.network.checkpoint import (
 )
 from aacvp_cli.network.fast_inference import resolve_precision
 from aacvp_cli.scene.model import Scene
-from aacvp_cli.training.config import AdaptConfig
+from aacvp_cli.training.config import AdaptConfig, resolve_layout
 from aacvp_cli.training.photometric import self_supervised_loss
 from aacvp_cli.training.train import TrainConfig, collate, run_batch
 
@@ -218,10 +218,21 @@ def _save_state(path: Path, state: dict) -> None:
 
 
 def _settings(cfg: AdaptConfig) -> dict:
-    """What must match for a saved adaptation to be continued (not the budget, the device or
-    the check after training)."""
+    """What must match for a saved adaptation to be continued (not the budget, the device,
+    the memory layout or the check after training)."""
     return json.loads(json.dumps({k: v for k, v in asdict(cfg).items()
-                                  if k not in ("minutes", "device", "depth_check")}))
+                                  if k not in ("minutes", "device", "depth_check", "layout")}))
+
+
+def _set_aside_earlier_weights(out_dir: Path) -> None:
+    """A new adaptation in ``out_dir`` renames an earlier one's ``adapted.pt`` to
+    ``adapted_previous.pt``: the folder's ``adapted.pt`` is then always the one its
+    ``adapt.json`` describes (absent when that run kept nothing), and nothing is lost."""
+    layout = OutputLayout(out_dir)
+    if layout.adapted_weights.is_file():
+        layout.adapted_weights.replace(layout.previous_weights)
+        log.warning("An earlier adaptation's weights in %s are now %s (a new one starts).",
+                    out_dir, layout.previous_weights.name)
 
 
 def _load_state(path: Path, weights_sha: str, cfg: AdaptConfig) -> dict | None:
@@ -263,6 +274,8 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
     payload = read_checkpoint(weights)
     model = model_from_payload(payload, weights).to(cfg.device)
     model.amp_dtype = resolve_precision(cfg.precision, cfg.device)
+    model.set_layout(resolve_layout(cfg.layout, model.amp_dtype is None,
+                                    torch.device(cfg.device).type))
     train_cfg = TrainConfig(out_dir=out_dir, cache_dir=out_dir, levels=1, num_views=cfg.views,
                             size=cfg.size, network=model.config)
     depth_cfg = None
@@ -275,6 +288,7 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     if saved is None:
+        _set_aside_earlier_weights(out_dir)
         before = held_out_score(model, arrays, refs)
         best_score, best_state = before, copy.deepcopy(model.state_dict())
         history = [{"iteration": 0, "held_out_within_1pct": before}]

@@ -57,6 +57,23 @@ def test_a_better_held_out_score_keeps_the_best_state(project, weights, tmp_path
     assert record["before"] == 0.1 and record["weights_sha256"]
 
 
+def test_a_new_adaptation_sets_an_earlier_ones_weights_aside(project, weights, tmp_path,
+                                                            monkeypatch):
+    """A second run in the same folder that keeps nothing leaves no adapted.pt behind (the
+    folder's adapted.pt is the one adapt.json describes), and the earlier file is kept."""
+    scores = iter([0.1, 0.3] + [0.2] * 1000)
+    monkeypatch.setattr(adapt_module, "held_out_score", lambda *args, **kw: next(scores))
+    run_dir = tmp_path / "run"
+    first = adapt(project, run_dir, _cfg(minutes=0.02, depth_check=False), weights=weights)
+    assert first.kept
+    earlier = (run_dir / "adapted.pt").read_bytes()
+    monkeypatch.setattr(adapt_module, "held_out_score", lambda *args, **kw: 0.5)
+    second = adapt(project, run_dir, _cfg(minutes=0.02, depth_check=False), weights=weights)
+    assert not second.kept and not (run_dir / "adapted.pt").exists()
+    assert (run_dir / "adapted_previous.pt").read_bytes() == earlier
+    assert json.loads((run_dir / "adapt.json").read_text())["kept"] is False
+
+
 def test_too_few_points_to_hold_out_is_an_input_error(project, weights, tmp_path):
     result = run("adapt", str(project), "--weights", str(weights), "--minutes", "0.01",
                  "--held-out", "0.05", "--out", str(tmp_path / "run"))
