@@ -50,6 +50,8 @@ class DepthConfig:
 
     coarse_planes: M at the coarsest level; residual_planes: M at every finer level;
     pixel_interval: residual plane spacing in pixels along the epipolar line;
+    refine_passes: extra residual passes at the finest level, each around the previous one's
+    depth (0: the paper's one pass per level);
     inverse_depth: coarse planes uniform in 1/depth (None: as the network was trained, see
     ``NetworkConfig.coarse_spacing``); confidence_mode: ``finest`` (mass near
     the expected depth at the finest level) or ``product`` (times the upsampled coarser ones).
@@ -58,11 +60,17 @@ class DepthConfig:
     coarse_planes: int = 48
     residual_planes: int = 8
     pixel_interval: float = 1.0
+    refine_passes: int = 0
     inverse_depth: bool | None = None
     confidence_mode: str = "finest"
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields; ``refine_passes`` only when set, so that the runs made before it existed
+        keep their config hash (and are not recomputed)."""
+        fields = asdict(self)
+        if not fields["refine_passes"]:
+            del fields["refine_passes"]
+        return fields
 
     def for_network(self, network: NetworkConfig) -> DepthConfig:
         """This config with ``inverse_depth`` filled in from how ``network`` was trained."""

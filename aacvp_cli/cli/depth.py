@@ -26,12 +26,14 @@ from aacvp_cli.cli.options import (
     NumSrcOpt,
     OutOpt,
     OverwriteOpt,
+    PixelIntervalOpt,
     PlanesOpt,
     PrecisionOpt,
     PresetOpt,
     ProjectArg,
     RayAddressOpt,
     RayOpt,
+    RefineOpt,
     ThreadsOpt,
     TileOpt,
     WeightsOpt,
@@ -66,10 +68,11 @@ def _auto_or_int(value: str, option: str) -> int | None:
 
 def build_config(preset: str, levels: str, tile: str, *, max_memory: float | None = None,
                  depth_range: tuple[float, float] | None = None, planes: str | None = None,
-                 **options):
+                 refine: int | None = None, pixel_interval: float | None = None, **options):
     """The preset's ``InferenceConfig`` with the options of ``depth`` and ``reconstruct`` applied,
     by their parameter names: ``levels`` and ``tile`` (auto or a number), ``max_memory`` (GB),
-    ``depth_range`` (MIN MAX), ``planes`` (COARSE,RESIDUAL) and every other option that was
+    ``depth_range`` (MIN MAX), ``planes`` (COARSE,RESIDUAL), ``refine`` and ``pixel_interval``
+    (the plane search) and every other option that was
     given (not None), named as its config field. Both commands call this, so an option is
     translated in one place."""
     from aacvp_cli.config import INFERENCE_PRESETS
@@ -82,9 +85,18 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
         given["max_memory_gb"] = max_memory
     if depth_range is not None:
         given["depth_range"] = (float(depth_range[0]), float(depth_range[1]))
-    if planes is not None:
-        given["depth"] = dataclasses.replace(INFERENCE_PRESETS[preset].depth,
-                                             **parse_planes(planes))
+    search = {} if planes is None else parse_planes(planes)
+    if refine is not None:
+        if refine < 0:
+            raise InputError(f"--refine takes a number of passes, 0 or more, not {refine}.")
+        search["refine_passes"] = refine
+    if pixel_interval is not None:
+        if not 0.05 <= pixel_interval <= 16:
+            raise InputError(f"--pixel-interval takes pixels between 0.05 and 16, not "
+                             f"{pixel_interval}.")
+        search["pixel_interval"] = pixel_interval
+    if search:
+        given["depth"] = dataclasses.replace(INFERENCE_PRESETS[preset].depth, **search)
     return dataclasses.replace(INFERENCE_PRESETS[preset], levels=_auto_or_int(levels, "--levels"),
                                tile=_auto_or_int(tile, "--tile"), **given)
 
@@ -113,6 +125,8 @@ def depth_command(
     preset: PresetOpt = "default",
     num_src: NumSrcOpt = None,
     planes: PlanesOpt = None,
+    refine: RefineOpt = None,
+    pixel_interval: PixelIntervalOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
     tile: TileOpt = "auto",
@@ -136,7 +150,8 @@ def depth_command(
 
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
                           max_memory=max_memory, precision=precision, device=device,
-                          threads=threads, depth_range=depth_range, planes=planes)
+                          threads=threads, depth_range=depth_range, planes=planes,
+                          refine=refine, pixel_interval=pixel_interval)
     summary = depth(project, images, out, refs, config, weights, overwrite,
                     progress=StageBars(echo_failures=len(refs) > 1, transient=True),
                     model=model).summary
@@ -158,6 +173,8 @@ def reconstruct_command(
     preset: PresetOpt = "default",
     num_src: NumSrcOpt = None,
     planes: PlanesOpt = None,
+    refine: RefineOpt = None,
+    pixel_interval: PixelIntervalOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
     tile: TileOpt = "auto",
@@ -185,7 +202,8 @@ def reconstruct_command(
 
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
                           max_memory=max_memory, precision=precision, device=device,
-                          threads=threads, depth_range=depth_range, planes=planes)
+                          threads=threads, depth_range=depth_range, planes=planes,
+                          refine=refine, pixel_interval=pixel_interval)
     cluster = ray_options(ray, ray_address, workers, cpus_per_worker, gpus_per_worker)
     result = reconstruct(project, out, images, split_refs(refs), config, weights, overwrite,
                          fuse_cloud=not no_fuse, cluster=cluster,

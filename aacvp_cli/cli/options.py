@@ -53,6 +53,12 @@ PhotometricOpt = Annotated[float, typer.Option(
 PlanesOpt = Annotated[str | None, typer.Option(
     "--planes", metavar="COARSE,RESIDUAL", help="Depth hypotheses of the coarsest level and of "
     "every finer one (default 48,8; fewer is faster, see the README's speed section).")]
+RefineOpt = Annotated[int | None, typer.Option(
+    "--refine", help="Extra residual passes at the finest level, each around the "
+    "previous pass's depth (default 0).")]
+PixelIntervalOpt = Annotated[float | None, typer.Option(
+    "--pixel-interval", help="Spacing of the residual planes in pixels of epipolar "
+    "motion (default 1, as trained).")]
 NumSrcOpt = Annotated[int | None, typer.Option(
     "--num-src", help="Source views per reference (default 4, or the preset's).")]
 WeightsOpt = Annotated[

@@ -160,7 +160,7 @@ def predict_depth(
     dmin = torch.tensor([float(depth_range[0])], device=device)
     dmax = torch.tensor([float(depth_range[1])], device=device)
     previous, outputs, timings = None, [], []
-    for level in range(levels, -1, -1):
+    for level in [*range(levels, -1, -1), *[0] * cfg.refine_passes]:
         start = time.perf_counter()
         inputs = level_inputs(ref, sources, level)
         hyp = level_hypotheses(inputs, previous, cfg, dmin, dmax)

@@ -139,3 +139,38 @@ def test_tiled_equals_untiled_on_cuda():
         whole = predict_depth(model, views[0], views[1:], (1.0, 4.0), 1, budget_bytes=HUGE)
         tiled = predict_depth(model, views[0], views[1:], (1.0, 4.0), 1, tile=16)
     assert _relative_agreement(tiled.depth, whole.depth) >= 0.999
+
+
+def test_a_refine_pass_is_the_finest_level_again_around_the_first_depth(monkeypatch):
+    """``refine_passes=1``: one more residual pass at the finest level, whose planes are
+    centred on the first pass's depth; it changes the map, and the default config's record
+    (hence every earlier run's config hash) does not mention it."""
+    from aacvp_cli.config import DepthConfig
+
+    torch.set_num_threads(1)
+    model = prepared("fp32")
+    images, K, poses = rig(64, 88, views=3, seed=4)
+    views = view_inputs(model, images, K, poses, levels=1)
+    passes = []
+    real_run_level = predict.run_level
+
+    def recording(model, inputs, hypotheses, tiles, residual=False):
+        out = real_run_level(model, inputs, hypotheses, tiles, residual)
+        passes.append((hypotheses.clone(), out[0].clone()))
+        return out
+
+    monkeypatch.setattr(predict, "run_level", recording)
+    with torch.inference_mode():
+        once = predict_depth(model, views[0], views[1:], (1.0, 4.0), 1, budget_bytes=HUGE)
+        passes.clear()
+        twice = predict_depth(model, views[0], views[1:], (1.0, 4.0), 1,
+                              DepthConfig(refine_passes=1), budget_bytes=HUGE)
+    assert [t.level for t in twice.levels] == [1, 0, 0]
+    (_, _), (_, first), (hypotheses, second) = passes
+    centre = hypotheses[:, 3:5].mean(1)  # 8 planes symmetric about the previous depth
+    np.testing.assert_allclose(centre.numpy(), first.numpy(), rtol=1e-4)
+    kept = twice.depth > 0
+    np.testing.assert_allclose(twice.depth[kept], second[0].numpy()[kept], rtol=1e-5)
+    assert _relative_agreement(once.depth, twice.depth, 1e-3) < 0.9
+    assert "refine_passes" not in DepthConfig().to_dict()
+    assert DepthConfig(refine_passes=2).to_dict()["refine_passes"] == 2
