@@ -51,24 +51,32 @@ def case(precision: str, layout: str, steps: int) -> dict:
     return {"median": statistics.median(seconds), "min": min(seconds)}
 
 
-def interleaved(precision: str, steps: int) -> str:
-    """The layouts' trainers stepping in turn; a markdown table of their medians."""
+def interleaved(precision: str, steps: int, adapt: bool = False) -> str:
+    """The layouts' trainers stepping in turn; a markdown table of their medians. ``adapt``:
+    ``aacvp adapt``'s step instead (batch 2, BatchNorm statistics frozen, lr 1e-4)."""
+    from aacvp_cli.training.adapt import _freeze_batchnorm
+
+    batch, lr = (2, 1e-4) if adapt else (BATCH, 2.5e-4)
     trainers = {}
     for layout in LAYOUTS:
         for seed in range(SCENES):
             cache_scene(CACHE, seed, 8, (160, 128))
         cfg = TrainConfig(out_dir=Path("/tmp/aacvp_bench_train"), cache_dir=CACHE,
-                          iterations=10**6, batch_size=BATCH, lr=2.5e-4, precision=precision,
+                          iterations=10**6, batch_size=batch, lr=lr, precision=precision,
                           init_weights=DEFAULT_WEIGHTS, layout=layout)
         trainers[layout] = Trainer(cfg)
         trainers[layout].refresh_scenes()
     seconds = {layout: [] for layout in LAYOUTS}
     for step in range(steps + 1):
         for layout, trainer in trainers.items():
+            if adapt:
+                _freeze_batchnorm(trainer.model)  # as adapt does before its steps
             took = trainer.step()["seconds"]
             if step:  # the first round warms up
                 seconds[layout].append(took)
-    lines = [f"Interleaved, {precision}, median of {steps} turns after one warm-up turn:", "",
+    what = "adapt's step (batch 2, frozen BatchNorm)" if adapt else f"batch {batch}"
+    lines = [f"Interleaved, {precision}, {what}, median of {steps} turns after one warm-up "
+             "turn:", "",
              "| layout | s / iteration (median) | fastest |", "|---|---|---|"]
     lines += [f"| {layout} | {statistics.median(s):.2f} | {min(s):.2f} |"
               for layout, s in seconds.items()]
@@ -107,6 +115,8 @@ def main() -> None:
     parser.add_argument("--case", help="internal: PRECISION:LAYOUT, prints its JSON")
     parser.add_argument("--interleaved", metavar="PRECISION",
                         help="the layouts taking turns in one process (fp32 or bf16)")
+    parser.add_argument("--adapt", action="store_true",
+                        help="with --interleaved: time aacvp adapt's step instead")
     parser.add_argument("--out", type=Path, help="also write the markdown table here")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -114,7 +124,7 @@ def main() -> None:
         precision, layout = args.case.split(":")
         print(json.dumps(case(precision, layout, args.steps)))
         return
-    text = (interleaved(args.interleaved, args.steps) if args.interleaved
+    text = (interleaved(args.interleaved, args.steps, args.adapt) if args.interleaved
             else report(args.threads, args.steps))
     print(text)
     if args.out:
