@@ -23,7 +23,7 @@ demo: $(STAMP)
 	$(BIN)/aacvp eval depth work_out/demo sample_data/synthetic_room/gt_depth; exit $$status
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow" tests
+	$(BIN)/python -m pytest -q -m "not slow" --durations=15 tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check aacvp_cli tests benchmarks
