@@ -60,6 +60,8 @@ log = logging.getLogger(__name__)
 MIN_HELD_OUT = 100
 #: References scored at each validation (evenly spread over the project).
 VALIDATION_REFERENCES = 12
+#: References per forward pass of the held-out check.
+VALIDATION_BATCH = 4
 #: Most pyramid levels of a training crop taken at the depth stage's resolution.
 DEPTH_SCALE_LEVELS = 2
 
@@ -87,11 +89,14 @@ class AdaptResult:
         return json.dumps(asdict(self), indent=2) + "\n"
 
 
-def held_out_score(model, arrays: dict, refs: list[int], views: int = 5) -> float:
+def held_out_score(model, arrays: dict, refs: list[int], views: int = 5,
+                   batch_size: int = VALIDATION_BATCH) -> float:
     """Share of the held-out points of ``refs`` whose depth is within 1 % (eval mode).
 
     Each reference runs at the arrays' resolution with its best ``views - 1`` sources and the
-    pyramid levels inference would use at that size.
+    pyramid levels inference would use at that size, ``batch_size`` references at a time (the
+    same depths as one at a time in eval mode; PyTorch's CPU heuristic sends small float32 3D
+    convolutions of a batch of one to its slow native path instead of oneDNN's).
     """
     depth_cfg = SampleConfig(views, arrays["images"].shape[2:0:-1], 1.0, False, views - 1)
     height = arrays["images"].shape[1]
@@ -99,18 +104,19 @@ def held_out_score(model, arrays: dict, refs: list[int], views: int = 5) -> floa
     model.eval()
     hits = total = 0
     with torch.no_grad():
-        for ref in refs:
-            sample = make_sample(arrays, depth_cfg, np.random.default_rng(0), ref=ref)
-            batch = collate([sample], "cpu")
+        for first in range(0, len(refs), batch_size):
+            chunk = refs[first:first + batch_size]
+            batch = collate([make_sample(arrays, depth_cfg, np.random.default_rng(0), ref=ref)
+                             for ref in chunk], "cpu")
             out = model(batch["images"], batch["K"], batch["cam_from_world"],
                         batch["depth_min"], batch["depth_max"], levels=auto_levels(height),
                         depth_config=DepthConfig())
-            truth = torch.from_numpy(arrays["held_out_depths"][ref])
-            pred = out["depths"][0][0]
-            ok = truth > 0
-            rel = (pred[ok] - truth[ok]).abs() / truth[ok]
-            hits += int((rel < 0.01).sum())
-            total += int(ok.sum())
+            for pred, ref in zip(out["depths"][0], chunk, strict=True):
+                truth = torch.from_numpy(arrays["held_out_depths"][ref])
+                ok = truth > 0
+                rel = (pred[ok] - truth[ok]).abs() / truth[ok]
+                hits += int((rel < 0.01).sum())
+                total += int(ok.sum())
     model.train(was_training)
     return hits / total if total else float("nan")
 

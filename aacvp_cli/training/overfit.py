@@ -21,6 +21,7 @@ from aacvp_cli.config import NetworkConfig
 from aacvp_cli.data.datasets import SampleConfig, cache_scene, load_scene_arrays, make_sample
 from aacvp_cli.network.fast_inference import resolve_precision
 from aacvp_cli.network.model import AACVPMVSNet
+from aacvp_cli.training.config import resolve_layout
 from aacvp_cli.training.losses import depth_metrics
 from aacvp_cli.training.train import VALIDATION_SEED, TrainConfig, collate, run_batch
 
@@ -73,7 +74,12 @@ def overfit_one_sample(
     arrays = load_scene_arrays(cache_scene(Path(cache), seed, 8, size))
     sample_cfg = SampleConfig(views, size, scale_jitter=1.0, colour_jitter=False,
                               source_pool=views - 1, min_visible=min_visible)
-    batch = collate([make_sample(arrays, sample_cfg, np.random.default_rng(0), ref=0)], "cpu")
+    # The sample twice: the same loss, gradients and batch statistics as the sample alone,
+    # and PyTorch's CPU heuristic sends float32 3D convolutions of a batch of one this small
+    # (N * C * D * H under 20,480) to its native path instead of oneDNN's: 2.2x slower per
+    # iteration for half the work (2-core AMD EPYC, session 16).
+    sample = make_sample(arrays, sample_cfg, np.random.default_rng(0), ref=0)
+    batch = collate([sample, sample], "cpu")
     cfg = TrainConfig(out_dir=Path(cache), cache_dir=Path(cache), levels=levels,
                       num_views=views, size=size, precision="fp32",
                       network=network or NetworkConfig(), loss_units=loss_units,
@@ -82,6 +88,7 @@ def overfit_one_sample(
         cfg = replace(cfg, gt_tolerance=gt_tolerance)
     model = AACVPMVSNet(cfg.network).train()
     model.amp_dtype = resolve_precision(precision, "cpu")
+    model.set_layout(resolve_layout("auto", model.amp_dtype is None, "cpu"))
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     losses, start = [], time.perf_counter()
     for _ in range(iterations):

@@ -74,6 +74,17 @@ def test_a_new_adaptation_sets_an_earlier_ones_weights_aside(project, weights, t
     assert json.loads((run_dir / "adapt.json").read_text())["kept"] is False
 
 
+def test_held_out_score_is_the_same_one_reference_at_a_time_and_batched(project, weights,
+                                                                         tmp_path):
+    prepared = adapt_module.prepare_project(project, tmp_path / "run", _cfg())
+    model = load_model(weights)
+    refs = prepared.refs[:3]
+    alone = adapt_module.held_out_score(model, prepared.arrays, refs, batch_size=1)
+    batched = adapt_module.held_out_score(model, prepared.arrays, refs, batch_size=2)
+    assert 0.0 <= alone <= 1.0 and len(refs) == 3
+    assert batched == pytest.approx(alone, abs=1e-9)
+
+
 def test_too_few_points_to_hold_out_is_an_input_error(project, weights, tmp_path):
     result = run("adapt", str(project), "--weights", str(weights), "--minutes", "0.01",
                  "--held-out", "0.05", "--out", str(tmp_path / "run"))
