@@ -1,7 +1,8 @@
 """The one-sample overfit check for each recipe change, one at a time (prints a table).
 
 Fresh weights, one fixed synthetic validation sample (seed 1,000,000, view 0, its 2 best
-sources), Adam 1e-3, batch 1, 150 iterations at 80x64 with 2 levels (as in the training issue).
+sources), Adam 1e-3, the sample twice per batch (the loss and gradients of the sample alone;
+batch 1 before session 16), 150 iterations at 80x64 with 2 levels (as in the training issue).
 Each row changes one thing from the shipped recipe; the first row is the recipe of sessions
 1-5. ``AbsRel`` is on the very sample trained on, in train mode (batch statistics) and in eval
 mode (running statistics, what inference uses).

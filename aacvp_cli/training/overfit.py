@@ -62,7 +62,8 @@ def overfit_one_sample(
     coarse_ce: float = 0.0,
     min_visible: int = 0,
 ) -> OverfitResult:
-    """Train fresh weights (batch 1, Adam) on one sample of scene ``seed`` at ``size``.
+    """Train fresh weights (Adam) on one sample of scene ``seed`` at ``size``, fed twice per
+    batch (the same loss and gradients as alone; see the comment at the batch).
 
     ``precision``: ``fp32``, ``bf16``, or ``auto`` (bf16 where the CPU runs it natively: the
     3D convolutions' float32 training kernels are 5-10x slower there).
