@@ -1,10 +1,13 @@
 """The one-sample overfit check: the training recipe must fit one sample (runs in CI).
 
-Fresh weights, one fixed synthetic sample (64 x 48, 3 views, 2 levels), 120 Adam steps: the
+Fresh weights, one fixed synthetic sample (48 x 32, 3 views, 2 levels), 120 Adam steps: the
 loss must fall to a small fraction of its start and the depth on that very sample must be
-close. With the recipe of sessions 1-5 (1 % block tolerance of the coarse ground truth) the
-same run stalls near a third of its first loss with AbsRel above 0.2 (``benchmarks/
-bench_overfit.py``), so this test fails on a recipe that cannot fit.
+close. With the recipe of sessions 1-5 (1 % block tolerance of the coarse ground truth,
+range units, linear planes, shared norms) the same run stalls above a tenth of its first loss
+with AbsRel 0.18 (``benchmarks/bench_overfit.py --iterations 120 --size 48x32``,
+``benchmarks/results_overfit.md``, session 17), so this test fails on a recipe that cannot
+fit. 48 x 32 keeps it under a minute on two AVX2 cores in fp32 (64 x 48 took 69 s in CI); at
+fewer iterations the eval-mode BatchNorm statistics have not settled on the shipped recipe.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from aacvp_cli.training.overfit import overfit_one_sample
 
 def test_recipe_fits_one_sample(tmp_path):
     torch.set_num_threads(2)
-    result = overfit_one_sample(tmp_path / "cache", iterations=120, size=(64, 48))
+    result = overfit_one_sample(tmp_path / "cache", iterations=120, size=(48, 32))
     assert all(torch.isfinite(torch.tensor(result.losses)))
     assert min(result.losses[-10:]) < 0.1 * result.losses[0], result.summary()
     assert result.abs_rel < 0.08, result.summary()
