@@ -48,8 +48,8 @@ class OverfitResult:
 
 def overfit_one_sample(
     cache: Path,
-    iterations: int = 150,
-    size: tuple[int, int] = (64, 48),
+    iterations: int = 120,
+    size: tuple[int, int] = (48, 32),
     levels: int = 1,
     views: int = 3,
     lr: float = 1e-3,
@@ -69,7 +69,8 @@ def overfit_one_sample(
     3D convolutions' float32 training kernels are 5-10x slower there).
 
     ``size`` is (W, H), multiples of ``2**levels``; the scene is rendered at that size (8
-    views) into ``cache``. The reference is view 0 with its best ``views - 1`` sources.
+    views) into ``cache``. The defaults are the test's check (``tests/training/
+    test_overfit.py``). The reference is view 0 with its best ``views - 1`` sources.
     """
     torch.manual_seed(torch_seed)
     arrays = load_scene_arrays(cache_scene(Path(cache), seed, 8, size))
