@@ -54,7 +54,10 @@ class DepthConfig:
     depth (0: the paper's one pass per level);
     inverse_depth: coarse planes uniform in 1/depth (None: as the network was trained, see
     ``NetworkConfig.coarse_spacing``); confidence_mode: ``finest`` (mass near
-    the expected depth at the finest level) or ``product`` (times the upsampled coarser ones).
+    the expected depth at the finest level) or ``product`` (times the upsampled coarser ones);
+    coarse_window: at inference, the coarsest level's depth is the expectation over the planes
+    within this many of its most probable one (``network.model.mode_expectation``; 0: over all
+    planes, the paper's soft argmax, which training always uses).
     """
 
     coarse_planes: int = 48
@@ -63,13 +66,15 @@ class DepthConfig:
     refine_passes: int = 0
     inverse_depth: bool | None = None
     confidence_mode: str = "finest"
+    coarse_window: int = 0
 
     def to_dict(self) -> dict:
-        """The fields; ``refine_passes`` only when set, so that the runs made before it existed
-        keep their config hash (and are not recomputed)."""
+        """The fields; ``refine_passes`` and ``coarse_window`` only when set, so that the runs
+        made before they existed keep their config hash (and are not recomputed)."""
         fields = asdict(self)
-        if not fields["refine_passes"]:
-            del fields["refine_passes"]
+        for name in ("refine_passes", "coarse_window"):
+            if not fields[name]:
+                del fields[name]
         return fields
 
     def for_network(self, network: NetworkConfig) -> DepthConfig:

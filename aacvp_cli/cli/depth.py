@@ -14,6 +14,7 @@ import typer
 from aacvp_cli.cli.errors import EXIT_FAILURE, handle_errors
 from aacvp_cli.cli.options import (
     RAY,
+    CoarseWindowOpt,
     CpusPerWorkerOpt,
     DepthRangeOpt,
     DeviceOpt,
@@ -68,11 +69,12 @@ def _auto_or_int(value: str, option: str) -> int | None:
 
 def build_config(preset: str, levels: str, tile: str, *, max_memory: float | None = None,
                  depth_range: tuple[float, float] | None = None, planes: str | None = None,
-                 refine: int | None = None, pixel_interval: float | None = None, **options):
+                 refine: int | None = None, pixel_interval: float | None = None,
+                 coarse_window: int | None = None, **options):
     """The preset's ``InferenceConfig`` with the options of ``depth`` and ``reconstruct`` applied,
     by their parameter names: ``levels`` and ``tile`` (auto or a number), ``max_memory`` (GB),
-    ``depth_range`` (MIN MAX), ``planes`` (COARSE,RESIDUAL), ``refine`` and ``pixel_interval``
-    (the plane search) and every other option that was
+    ``depth_range`` (MIN MAX), ``planes`` (COARSE,RESIDUAL), ``refine``, ``pixel_interval`` and
+    ``coarse_window`` (the plane search) and every other option that was
     given (not None), named as its config field. Both commands call this, so an option is
     translated in one place."""
     from aacvp_cli.config import INFERENCE_PRESETS
@@ -95,6 +97,11 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
             raise InputError(f"--pixel-interval takes pixels between 0.05 and 16, not "
                              f"{pixel_interval}.")
         search["pixel_interval"] = pixel_interval
+    if coarse_window is not None:
+        if coarse_window < 0:
+            raise InputError(f"--coarse-window takes a number of planes, 0 or more, not "
+                             f"{coarse_window}.")
+        search["coarse_window"] = coarse_window
     if search:
         given["depth"] = dataclasses.replace(INFERENCE_PRESETS[preset].depth, **search)
     return dataclasses.replace(INFERENCE_PRESETS[preset], levels=_auto_or_int(levels, "--levels"),
@@ -127,6 +134,7 @@ def depth_command(
     planes: PlanesOpt = None,
     refine: RefineOpt = None,
     pixel_interval: PixelIntervalOpt = None,
+    coarse_window: CoarseWindowOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
     tile: TileOpt = "auto",
@@ -151,7 +159,8 @@ def depth_command(
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
                           max_memory=max_memory, precision=precision, device=device,
                           threads=threads, depth_range=depth_range, planes=planes,
-                          refine=refine, pixel_interval=pixel_interval)
+                          refine=refine, pixel_interval=pixel_interval,
+                          coarse_window=coarse_window)
     summary = depth(project, images, out, refs, config, weights, overwrite,
                     progress=StageBars(echo_failures=len(refs) > 1, transient=True),
                     model=model).summary
@@ -175,6 +184,7 @@ def reconstruct_command(
     planes: PlanesOpt = None,
     refine: RefineOpt = None,
     pixel_interval: PixelIntervalOpt = None,
+    coarse_window: CoarseWindowOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
     tile: TileOpt = "auto",
@@ -203,7 +213,8 @@ def reconstruct_command(
     config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
                           max_memory=max_memory, precision=precision, device=device,
                           threads=threads, depth_range=depth_range, planes=planes,
-                          refine=refine, pixel_interval=pixel_interval)
+                          refine=refine, pixel_interval=pixel_interval,
+                          coarse_window=coarse_window)
     cluster = ray_options(ray, ray_address, workers, cpus_per_worker, gpus_per_worker)
     result = reconstruct(project, out, images, split_refs(refs), config, weights, overwrite,
                          fuse_cloud=not no_fuse, cluster=cluster,

@@ -59,6 +59,9 @@ RefineOpt = Annotated[int | None, typer.Option(
 PixelIntervalOpt = Annotated[float | None, typer.Option(
     "--pixel-interval", help="Spacing of the residual planes in pixels of epipolar "
     "motion (default 1, as trained).")]
+CoarseWindowOpt = Annotated[int | None, typer.Option(
+    "--coarse-window", help="Read the coarsest level's depth over this many planes either side "
+    "of its most probable one (default 0: the expectation over all planes, as the paper).")]
 NumSrcOpt = Annotated[int | None, typer.Option(
     "--num-src", help="Source views per reference (default 4, or the preset's).")]
 WeightsOpt = Annotated[

@@ -27,7 +27,12 @@ from aacvp_cli.network.hypotheses import (
     residual_planes,
     upsample_depth,
 )
-from aacvp_cli.network.model import LevelInputs, LevelOutput, combine_confidence
+from aacvp_cli.network.model import (
+    LevelInputs,
+    LevelOutput,
+    combine_confidence,
+    mode_expectation,
+)
 from aacvp_cli.network.pyramid import level_intrinsics
 
 log = logging.getLogger(__name__)
@@ -99,17 +104,20 @@ def level_inputs(ref: ViewInput, sources: list[ViewInput], level: int) -> LevelI
     )
 
 
-def run_level(model, inputs: LevelInputs, hypotheses: torch.Tensor,
-              tiles: list[Tile], residual: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def run_level(model, inputs: LevelInputs, hypotheses: torch.Tensor, tiles: list[Tile],
+              residual: bool = False, coarse_window: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """``(depth, confidence)`` (1, H, W) of a level, from ``tiles`` stitched by their cores.
 
-    ``residual``: a finer level (residual planes), not the coarse plane sweep.
+    ``residual``: a finer level (residual planes), not the coarse plane sweep;
+    ``coarse_window`` above 0: the coarse level's depth is read over that many planes either
+    side of its most probable one (``mode_expectation``), not over all of them.
     Convention: every tile passes its top-left pixel as ``offset``, so its pixel centres are
     those of the whole level.
     """
+    window = 0 if residual else coarse_window
     if len(tiles) == 1:
         out = model.estimate_level(inputs, hypotheses, residual)
-        return out.depth, out.confidence
+        return _readout(out, window), out.confidence
     depth = hypotheses.new_zeros(hypotheses.shape[0], *hypotheses.shape[2:])
     confidence = torch.zeros_like(depth)
     for tile in tiles:
@@ -121,10 +129,17 @@ def run_level(model, inputs: LevelInputs, hypotheses: torch.Tensor,
         hyp = hypotheses[..., tile.y0 : tile.y1, tile.x0 : tile.x1].contiguous()
         out = model.estimate_level(sub, hyp, residual)
         rows, cols = tile.core_in_tile
-        depth[:, tile.cy0 : tile.cy1, tile.cx0 : tile.cx1] = out.depth[:, rows, cols]
+        depth[:, tile.cy0 : tile.cy1, tile.cx0 : tile.cx1] = _readout(out, window)[:, rows, cols]
         confidence[:, tile.cy0 : tile.cy1, tile.cx0 : tile.cx1] = out.confidence[:, rows, cols]
         del out, sub, hyp
     return depth, confidence
+
+
+def _readout(out: LevelOutput, window: int) -> torch.Tensor:
+    """The level's depth (B, H, W): its expectation, or over ``window`` planes of its mode."""
+    if window <= 0:
+        return out.depth
+    return mode_expectation(out.prob, out.hypotheses, window).to(out.depth.dtype)
 
 
 def level_hypotheses(inputs: LevelInputs, previous: torch.Tensor | None, cfg: DepthConfig,
@@ -167,7 +182,8 @@ def predict_depth(
         hh, ww = hyp.shape[-2:]
         core = choose_tile(hh, ww, hyp.shape[1], budget_bytes, tile)
         tiles = plan_tiles(hh, ww, core)
-        depth, confidence = run_level(model, inputs, hyp, tiles, residual=previous is not None)
+        depth, confidence = run_level(model, inputs, hyp, tiles, residual=previous is not None,
+                                      coarse_window=cfg.coarse_window)
         outputs.append(LevelOutput(depth, None, None, confidence))
         previous = depth
         if device.type == "cuda":

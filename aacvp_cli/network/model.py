@@ -77,6 +77,20 @@ def expectation_confidence(prob: torch.Tensor, window: int = 4) -> torch.Tensor:
     return mass[:, 0].clamp(0.0, 1.0)
 
 
+def mode_expectation(prob: torch.Tensor, hypotheses: torch.Tensor, radius: int) -> torch.Tensor:
+    """Expected hypothesis over the planes within ``radius`` of the most probable one: (B, H, W).
+
+    The probabilities of those ``2 * radius + 1`` planes are renormalised. Where the softmax
+    is split between two surfaces (a foreground edge over its background), the plain
+    expectation lands between them, on neither; this one stays on the more probable surface.
+    ``radius >= D - 1`` is the plain expectation. Shapes: prob, hypotheses (B, D, H, W).
+    """
+    index = torch.arange(prob.shape[1], device=prob.device)[None, :, None, None]
+    near = (index - prob.argmax(1, keepdim=True)).abs() <= radius
+    kept = prob * near
+    return (kept * hypotheses).sum(1) / kept.sum(1).clamp_min(1e-12)
+
+
 class AACVPMVSNet(nn.Module):
     """The network. ``forward`` runs the whole pyramid; the pipeline may instead call
     ``pyramid_features`` once per image and ``estimate_level`` per level and tile.

@@ -141,21 +141,26 @@ def test_tiled_equals_untiled_on_cuda():
     assert _relative_agreement(tiled.depth, whole.depth) >= 0.999
 
 
+def _small_rig(seed: int):
+    """The fp32 test model and the view inputs of a 3-view 64 x 88 rig (1 level above)."""
+    torch.set_num_threads(1)
+    model = prepared("fp32")
+    images, K, poses = rig(64, 88, views=3, seed=seed)
+    return model, view_inputs(model, images, K, poses, levels=1)
+
+
 def test_a_refine_pass_is_the_finest_level_again_around_the_first_depth(monkeypatch):
     """``refine_passes=1``: one more residual pass at the finest level, whose planes are
     centred on the first pass's depth; it changes the map, and the default config's record
     (hence every earlier run's config hash) does not mention it."""
     from aacvp_cli.config import DepthConfig
 
-    torch.set_num_threads(1)
-    model = prepared("fp32")
-    images, K, poses = rig(64, 88, views=3, seed=4)
-    views = view_inputs(model, images, K, poses, levels=1)
+    model, views = _small_rig(4)
     passes = []
     real_run_level = predict.run_level
 
-    def recording(model, inputs, hypotheses, tiles, residual=False):
-        out = real_run_level(model, inputs, hypotheses, tiles, residual)
+    def recording(model, inputs, hypotheses, tiles, residual=False, **options):
+        out = real_run_level(model, inputs, hypotheses, tiles, residual, **options)
         passes.append((hypotheses.clone(), out[0].clone()))
         return out
 
@@ -174,3 +179,45 @@ def test_a_refine_pass_is_the_finest_level_again_around_the_first_depth(monkeypa
     assert _relative_agreement(once.depth, twice.depth, 1e-3) < 0.9
     assert "refine_passes" not in DepthConfig().to_dict()
     assert DepthConfig(refine_passes=2).to_dict()["refine_passes"] == 2
+
+
+def test_the_coarse_readout_is_the_mode_expectation_of_the_coarse_level(monkeypatch):
+    """``coarse_window``: the coarse level's depth is ``mode_expectation`` of its probabilities
+    (tiled or not), the finer levels keep the plain expectation, and 0 is the paper's readout."""
+    from aacvp_cli.config import DepthConfig
+    from aacvp_cli.network.model import mode_expectation
+
+    model, views = _small_rig(5)
+    levels = []
+    real_estimate = model.estimate_level
+
+    def recording(inputs, hypotheses, residual=False):
+        out = real_estimate(inputs, hypotheses, residual)
+        levels.append((residual, out))
+        return out
+
+    real_run_level = predict.run_level
+    stitched = []
+
+    def recording_run(*args, **options):
+        out = real_run_level(*args, **options)
+        stitched.append(out[0].clone())
+        return out
+
+    monkeypatch.setattr(model, "estimate_level", recording)
+    monkeypatch.setattr(predict, "run_level", recording_run)
+    with torch.inference_mode():
+        windowed = predict_depth(model, views[0], views[1:], (1.0, 4.0), 1,
+                                 DepthConfig(coarse_window=2), budget_bytes=HUGE)
+        (_, coarse), (_, fine) = levels
+        torch.testing.assert_close(stitched[0], mode_expectation(coarse.prob,
+                                                                 coarse.hypotheses, 2))
+        torch.testing.assert_close(stitched[1], fine.depth)
+        levels.clear()
+        tiled = predict_depth(model, views[0], views[1:], (1.0, 4.0), 1,
+                              DepthConfig(coarse_window=2), tile=16)
+        plain = predict_depth(model, views[0], views[1:], (1.0, 4.0), 1,
+                              DepthConfig(coarse_window=0), budget_bytes=HUGE)
+    assert _relative_agreement(tiled.depth, windowed.depth) >= 0.999
+    assert _relative_agreement(plain.depth, windowed.depth, 1e-3) < 0.99
+    assert "coarse_window" not in DepthConfig().to_dict()

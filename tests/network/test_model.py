@@ -80,3 +80,19 @@ def test_checkpoint_round_trip_and_config_mismatch(tmp_path):
     assert load_model(tmp_path / "foreign.ckpt", NetworkConfig()).config.groups == 4
     with pytest.raises(InputError, match="shape"):
         load_model(tmp_path / "foreign.ckpt", NetworkConfig(groups=8))
+
+
+def test_mode_expectation_stays_on_the_more_probable_of_two_surfaces():
+    """A softmax split 0.6 / 0.4 between planes 2 and 9: the plain expectation lands between
+    the two surfaces, the readout around the mode on the nearer one's neighbourhood."""
+    from aacvp_cli.network.model import mode_expectation
+
+    hyp = torch.arange(1.0, 13.0)[None, :, None, None].expand(1, 12, 2, 3)
+    prob = torch.zeros(1, 12, 2, 3)
+    prob[:, 1], prob[:, 2], prob[:, 3], prob[:, 9] = 0.1, 0.4, 0.1, 0.4
+    plain = (prob * hyp).sum(1)
+    torch.testing.assert_close(plain, torch.full((1, 2, 3), 0.1 * 2 + 0.4 * 3 + 0.1 * 4 + 0.4 * 10))
+    around = mode_expectation(prob, hyp, 2)
+    torch.testing.assert_close(around, torch.full((1, 2, 3), (0.1 * 2 + 0.4 * 3 + 0.1 * 4) / 0.6))
+    torch.testing.assert_close(mode_expectation(prob, hyp, 0), torch.full((1, 2, 3), 3.0))
+    torch.testing.assert_close(mode_expectation(prob, hyp, 11), plain)
