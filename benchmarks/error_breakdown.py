@@ -10,7 +10,10 @@ SCENES the ``aacvp synth`` projects with ``gt_depth/``): every reference of each
   0 means no source sees it, so no plane sweep can find it;
 - depth position: where the true depth sits in the reference's depth range, in inverse depth
   (0 = near end, 1 = far end), as the coarse planes are placed;
-- distance to a depth edge: pixels to the nearest jump of more than 10 % in true depth.
+- distance to a depth edge: pixels to the nearest jump of more than 10 % in true depth;
+- bias by depth position: for the pixels two or more sources see, where the predicted depth
+  sits in the range against where the true one does (median of the signed difference, in
+  the same 0-1 inverse-depth units; negative = predicted nearer than true).
 
 "contribution" is the share of the total absolute relative error from those pixels.
 
@@ -50,7 +53,8 @@ def edge_distance(gt: np.ndarray) -> np.ndarray:
 
 def collect(run: Path, scenes: Path) -> dict[str, np.ndarray]:
     """Per pixel with truth and prediction: rel (relative error), visible, position, edge."""
-    parts: dict[str, list[np.ndarray]] = {"rel": [], "visible": [], "position": [], "edge": []}
+    parts: dict[str, list[np.ndarray]] = {"rel": [], "visible": [], "position": [], "edge": [],
+                                          "predicted": []}
     for scene in sorted(p for p in scenes.glob("scene_*") if (run / p.name).is_dir()):
         views = json.loads((run / scene.name / "views.json").read_text())
         rec = pycolmap.Reconstruction(str(scene / "sparse" / "0"))
@@ -74,6 +78,8 @@ def collect(run: Path, scenes: Path) -> dict[str, np.ndarray]:
             parts["rel"].append((np.abs(pred - gt) / safe)[ok])
             parts["visible"].append(visible_count(gt, K, T, sources)[ok])
             parts["position"].append(((1 / lo - 1 / safe) / (1 / lo - 1 / hi))[ok])
+            parts["predicted"].append(((1 / lo - 1 / np.maximum(pred, 1e-9))
+                                       / (1 / lo - 1 / hi))[ok])
             parts["edge"].append(edge_distance(gt)[ok])
     if not parts["rel"]:
         raise SystemExit(f"no depth maps of {scenes} under {run}")
@@ -108,6 +114,23 @@ def main() -> None:
               _ranges(pos, [-np.inf, 0.2, 0.4, 0.6, 0.8, np.inf]))
         table("pixels to a depth edge", rel,
               _ranges(d["edge"], [0, 2, 4, 8, 16, 32, np.inf]))
+        seen = d["visible"] >= 2
+        bias_table(pos[seen], d["predicted"][seen],
+                   _ranges(pos[seen], [-np.inf, 0.2, 0.4, 0.6, 0.8, np.inf]))
+
+
+def bias_table(true_pos: np.ndarray, pred_pos: np.ndarray,
+               bins: list[tuple[str, np.ndarray]]) -> None:
+    """Per bin of true position: share, median predicted position, median signed error and
+    the share within 0.02 of the range (pixels seen by two or more sources)."""
+    print("\n| true depth position, seen by >= 2 sources | share of those pixels | median "
+          "predicted position | median predicted - true | within 0.02 |")
+    print("|---|---:|---:|---:|---:|")
+    for label, mask in bins:
+        if mask.any():
+            diff = pred_pos[mask] - true_pos[mask]
+            print(f"| {label} | {mask.mean():.3f} | {np.median(pred_pos[mask]):.2f} | "
+                  f"{np.median(diff):+.3f} | {(np.abs(diff) < 0.02).mean():.2f} |")
 
 
 def _ranges(values: np.ndarray, edges: list[float]) -> list[tuple[str, np.ndarray]]:
