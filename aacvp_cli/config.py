@@ -57,7 +57,9 @@ class DepthConfig:
     the expected depth at the finest level) or ``product`` (times the upsampled coarser ones);
     coarse_window: at inference, the coarsest level's depth is the expectation over the planes
     within this many of its most probable one (``network.model.mode_expectation``; 0: over all
-    planes, the paper's soft argmax, which training always uses).
+    planes, the paper's soft argmax, which training always uses); far_planes: at inference,
+    the coarse planes reach this many of their spacings beyond the far end of the depth range
+    (``network.hypotheses.far_end_beyond``; 0: they end at it, as in training).
     """
 
     coarse_planes: int = 48
@@ -67,12 +69,13 @@ class DepthConfig:
     inverse_depth: bool | None = None
     confidence_mode: str = "finest"
     coarse_window: int = 0
+    far_planes: float = 0.0
 
     def to_dict(self) -> dict:
-        """The fields; ``refine_passes`` and ``coarse_window`` only when set, so that the runs
-        made before they existed keep their config hash (and are not recomputed)."""
+        """The fields; ``refine_passes``, ``coarse_window`` and ``far_planes`` only when set, so
+        that the runs made before they existed keep their config hash (not recomputed)."""
         fields = asdict(self)
-        for name in ("refine_passes", "coarse_window"):
+        for name in ("refine_passes", "coarse_window", "far_planes"):
             if not fields[name]:
                 del fields[name]
         return fields

@@ -18,6 +18,7 @@ from aacvp_cli.cli.options import (
     CpusPerWorkerOpt,
     DepthRangeOpt,
     DeviceOpt,
+    FarPlanesOpt,
     GpusPerWorkerOpt,
     ImagesOpt,
     LevelsOpt,
@@ -70,11 +71,12 @@ def _auto_or_int(value: str, option: str) -> int | None:
 def build_config(preset: str, levels: str, tile: str, *, max_memory: float | None = None,
                  depth_range: tuple[float, float] | None = None, planes: str | None = None,
                  refine: int | None = None, pixel_interval: float | None = None,
-                 coarse_window: int | None = None, **options):
+                 coarse_window: int | None = None, far_planes: float | None = None,
+                 **options):
     """The preset's ``InferenceConfig`` with the options of ``depth`` and ``reconstruct`` applied,
     by their parameter names: ``levels`` and ``tile`` (auto or a number), ``max_memory`` (GB),
-    ``depth_range`` (MIN MAX), ``planes`` (COARSE,RESIDUAL), ``refine``, ``pixel_interval`` and
-    ``coarse_window`` (the plane search) and every other option that was
+    ``depth_range`` (MIN MAX), ``planes`` (COARSE,RESIDUAL), ``refine``, ``pixel_interval``,
+    ``coarse_window`` and ``far_planes`` (the plane search) and every other option that was
     given (not None), named as its config field. Both commands call this, so an option is
     translated in one place."""
     from aacvp_cli.config import INFERENCE_PRESETS
@@ -102,6 +104,11 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
             raise InputError(f"--coarse-window takes a number of planes, 0 or more, not "
                              f"{coarse_window}.")
         search["coarse_window"] = coarse_window
+    if far_planes is not None:
+        if not 0 <= far_planes <= 48:
+            raise InputError(f"--far-planes takes plane spacings between 0 and 48, not "
+                             f"{far_planes}.")
+        search["far_planes"] = float(far_planes)
     if search:
         given["depth"] = dataclasses.replace(INFERENCE_PRESETS[preset].depth, **search)
     return dataclasses.replace(INFERENCE_PRESETS[preset], levels=_auto_or_int(levels, "--levels"),
@@ -135,6 +142,7 @@ def depth_command(
     refine: RefineOpt = None,
     pixel_interval: PixelIntervalOpt = None,
     coarse_window: CoarseWindowOpt = None,
+    far_planes: FarPlanesOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
     tile: TileOpt = "auto",
@@ -160,7 +168,7 @@ def depth_command(
                           max_memory=max_memory, precision=precision, device=device,
                           threads=threads, depth_range=depth_range, planes=planes,
                           refine=refine, pixel_interval=pixel_interval,
-                          coarse_window=coarse_window)
+                          coarse_window=coarse_window, far_planes=far_planes)
     summary = depth(project, images, out, refs, config, weights, overwrite,
                     progress=StageBars(echo_failures=len(refs) > 1, transient=True),
                     model=model).summary
@@ -185,6 +193,7 @@ def reconstruct_command(
     refine: RefineOpt = None,
     pixel_interval: PixelIntervalOpt = None,
     coarse_window: CoarseWindowOpt = None,
+    far_planes: FarPlanesOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
     tile: TileOpt = "auto",
@@ -214,7 +223,7 @@ def reconstruct_command(
                           max_memory=max_memory, precision=precision, device=device,
                           threads=threads, depth_range=depth_range, planes=planes,
                           refine=refine, pixel_interval=pixel_interval,
-                          coarse_window=coarse_window)
+                          coarse_window=coarse_window, far_planes=far_planes)
     cluster = ray_options(ray, ray_address, workers, cpus_per_worker, gpus_per_worker)
     result = reconstruct(project, out, images, split_refs(refs), config, weights, overwrite,
                          fuse_cloud=not no_fuse, cluster=cluster,

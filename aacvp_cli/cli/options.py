@@ -62,6 +62,9 @@ PixelIntervalOpt = Annotated[float | None, typer.Option(
 CoarseWindowOpt = Annotated[int | None, typer.Option(
     "--coarse-window", help="Read the coarsest level's depth over this many planes either side "
     "of its most probable one (default 0: the expectation over all planes, as the paper).")]
+FarPlanesOpt = Annotated[float | None, typer.Option(
+    "--far-planes", help="Let the coarse planes reach this many plane spacings beyond the far "
+    "end of each depth range (at most 5x it; default 0: they end there, as in training).")]
 NumSrcOpt = Annotated[int | None, typer.Option(
     "--num-src", help="Source views per reference (default 4, or the preset's).")]
 WeightsOpt = Annotated[

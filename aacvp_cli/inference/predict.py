@@ -24,6 +24,7 @@ from aacvp_cli.inference.tiling import Tile, choose_tile, plan_tiles
 from aacvp_cli.network.hypotheses import (
     coarse_planes,
     epipolar_depth_step,
+    far_end_beyond,
     residual_planes,
     upsample_depth,
 )
@@ -167,11 +168,15 @@ def predict_depth(
     """Depth and confidence of ``ref`` from ``sources`` (run under ``torch.inference_mode``).
 
     ``budget_bytes`` bounds every level's cost volume (levels above it are tiled); an explicit
-    ``tile`` tiles every level larger than it. Depths outside the range by more than
-    ``RANGE_SLACK`` and non-finite ones become 0, with confidence 0.
+    ``tile`` tiles every level larger than it. Depths outside the range (its far end moved
+    by ``cfg.far_planes``) by more than ``RANGE_SLACK`` and non-finite ones become 0, with
+    confidence 0.
     """
     cfg = (cfg or DepthConfig()).for_network(model.config)
     device = ref.features[0].device
+    depth_range = (float(depth_range[0]),
+                   far_end_beyond(float(depth_range[0]), float(depth_range[1]),
+                                  cfg.coarse_planes, cfg.far_planes, bool(cfg.inverse_depth)))
     dmin = torch.tensor([float(depth_range[0])], device=device)
     dmax = torch.tensor([float(depth_range[1])], device=device)
     previous, outputs, timings = None, [], []

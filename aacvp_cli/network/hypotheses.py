@@ -13,6 +13,27 @@ import torch.nn.functional as F
 
 from aacvp_cli.geometry.warping import reference_rays, relative_projection
 
+#: ``far_end_beyond`` never moves the far end past this multiple of the range's own.
+FAR_END_CAP = 5.0
+
+
+def far_end_beyond(depth_min: float, depth_max: float, planes: int, extra: float,
+                   inverse: bool) -> float:
+    """The far end of a coarse plane sweep moved ``extra`` plane spacings beyond ``depth_max``.
+
+    The spacing is that of ``planes`` planes over the range, in 1/depth when ``inverse``; the
+    result is at most ``FAR_END_CAP * depth_max`` (on wide ranges the inverse-depth far end is
+    within a plane or two of infinity). ``extra <= 0`` returns ``depth_max``.
+    """
+    if extra <= 0:
+        return float(depth_max)
+    cap = FAR_END_CAP * depth_max
+    if inverse:
+        step = (1.0 / depth_min - 1.0 / depth_max) / (planes - 1)
+        inv_far = 1.0 / depth_max - extra * step
+        return float(cap if inv_far <= 1.0 / cap else 1.0 / inv_far)
+    return float(min(depth_max + extra * (depth_max - depth_min) / (planes - 1), cap))
+
 
 def coarse_planes(
     depth_min: torch.Tensor, depth_max: torch.Tensor, num: int, height: int, width: int,

@@ -40,13 +40,14 @@ def test_planes_reach_the_depth_search_and_the_config_record(project, weights):
     assert (depth["coarse_planes"], depth["residual_planes"]) == (16, 4)
 
 
-def test_refine_pixel_interval_and_coarse_window_reach_the_depth_search_and_the_record(
+def test_the_plane_search_options_reach_the_depth_search_and_the_record(
         project, weights):
     result = run("depth", project, "--ref", "1", "--weights", weights, "--refine", "1",
-                 "--pixel-interval", "0.5", "--coarse-window", "2", *FAST)
+                 "--pixel-interval", "0.5", "--coarse-window", "2", "--far-planes", "1.5", *FAST)
     assert result.exit_code == 0, result.output
     depth = json.loads((project / "aacvp" / "run.json").read_text())["config"]["depth"]
-    assert (depth["refine_passes"], depth["pixel_interval"], depth["coarse_window"]) == (1, 0.5, 2)
+    assert (depth["refine_passes"], depth["pixel_interval"]) == (1, 0.5)
+    assert (depth["coarse_window"], depth["far_planes"]) == (2, 1.5)
 
 
 def test_reconstruct_reports_a_corrupt_image_and_finishes_the_others(project, weights):
@@ -102,6 +103,7 @@ def test_interrupt_exits_130_and_keeps_what_was_finished(project, weights, monke
     (["--refine", "-1"], ["--refine"]),
     (["--pixel-interval", "0"], ["--pixel-interval"]),
     (["--coarse-window", "-1"], ["--coarse-window"]),
+    (["--far-planes", "-1"], ["--far-planes"]),
     (["--ref", "nosuch.jpg"], ["nosuch.jpg", "registered"]),
     (["--ref", "0000.jpeg"], ["did you mean 0000.jpg"]),
 ])

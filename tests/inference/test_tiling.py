@@ -221,3 +221,30 @@ def test_the_coarse_readout_is_the_mode_expectation_of_the_coarse_level(monkeypa
     assert _relative_agreement(tiled.depth, windowed.depth) >= 0.999
     assert _relative_agreement(plain.depth, windowed.depth, 1e-3) < 0.99
     assert "coarse_window" not in DepthConfig().to_dict()
+
+
+def test_far_planes_move_the_last_coarse_plane_beyond_the_range(monkeypatch):
+    """``far_planes``: the coarse sweep ends ``far_end_beyond`` the range's far end (the
+    finer levels search around the depth as always); 0 ends at the range."""
+    from aacvp_cli.config import DepthConfig
+    from aacvp_cli.network.hypotheses import far_end_beyond
+
+    model, views = _small_rig(6)
+    coarse = []
+    real_run_level = predict.run_level
+
+    def recording(model, inputs, hypotheses, tiles, residual=False, **options):
+        if not residual:
+            coarse.append(hypotheses[0, :, 0, 0].clone())
+        return real_run_level(model, inputs, hypotheses, tiles, residual, **options)
+
+    monkeypatch.setattr(predict, "run_level", recording)
+    with torch.inference_mode():
+        predict_depth(model, views[0], views[1:], (1.0, 4.0), 1, budget_bytes=HUGE)
+        predict_depth(model, views[0], views[1:], (1.0, 4.0), 1, DepthConfig(far_planes=2),
+                      budget_bytes=HUGE)
+    plain, beyond = coarse
+    assert plain[-1].item() == pytest.approx(4.0, rel=1e-5)
+    assert beyond[-1].item() == pytest.approx(far_end_beyond(1.0, 4.0, 48, 2, True), rel=1e-5)
+    assert beyond[0].item() == pytest.approx(1.0, rel=1e-5)
+    assert "far_planes" not in DepthConfig().to_dict()

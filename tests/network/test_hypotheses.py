@@ -119,3 +119,14 @@ def test_step_ignores_sources_the_point_is_behind():
     torch.testing.assert_close(mixed, alone)
     nobody = epipolar_depth_step(depth, batch(K), [batch(K)], [batch(behind)])
     torch.testing.assert_close(nobody, 0.01 * depth)  # documented fallback: 1 % of the depth
+
+
+def test_far_end_beyond_moves_the_far_end_by_plane_spacings_and_stops_at_the_cap():
+    from aacvp_cli.network.hypotheses import FAR_END_CAP, far_end_beyond
+
+    far = far_end_beyond(1.0, 2.0, 48, 2.0, inverse=True)
+    assert abs((1 / 2.0 - 1 / far) - 2 * (1 / 1.0 - 1 / 2.0) / 47) < 1e-12
+    assert abs(far_end_beyond(1.0, 2.0, 48, 2.0, inverse=False) - (2.0 + 2 * 1.0 / 47)) < 1e-12
+    # a 20x range: two inverse-depth spacings beyond 1/20 pass 1/depth = 0, so the cap holds
+    assert far_end_beyond(1.0, 20.0, 48, 2.0, inverse=True) == FAR_END_CAP * 20.0
+    assert far_end_beyond(1.0, 2.0, 48, 0.0, inverse=True) == 2.0
