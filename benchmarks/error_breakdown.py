@@ -51,6 +51,20 @@ def edge_distance(gt: np.ndarray) -> np.ndarray:
     return cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 3)
 
 
+def range_position(depth: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Where ``depth`` sits in the range ``lo``-``hi``, uniform in 1/depth as the coarse planes
+    are placed: 0 at the near end, 1 at the far end (same shape; depth floored at 1e-9)."""
+    return (1 / lo - 1 / np.maximum(depth, 1e-9)) / (1 / lo - 1 / hi)
+
+
+def bias_cells(true_pos: np.ndarray, pred_pos: np.ndarray) -> str:
+    """``median predicted | median predicted - true | share within 0.02`` of some pixels'
+    range positions, as Markdown cells."""
+    diff = pred_pos - true_pos
+    return (f"{np.median(pred_pos):.2f} | {np.median(diff):+.3f} | "
+            f"{(np.abs(diff) < 0.02).mean():.2f}")
+
+
 def collect(run: Path, scenes: Path) -> dict[str, np.ndarray]:
     """Per pixel with truth and prediction: rel (relative error), visible, position, edge."""
     parts: dict[str, list[np.ndarray]] = {"rel": [], "visible": [], "position": [], "edge": [],
@@ -77,9 +91,8 @@ def collect(run: Path, scenes: Path) -> dict[str, np.ndarray]:
             safe = np.maximum(gt, 1e-9)
             parts["rel"].append((np.abs(pred - gt) / safe)[ok])
             parts["visible"].append(visible_count(gt, K, T, sources)[ok])
-            parts["position"].append(((1 / lo - 1 / safe) / (1 / lo - 1 / hi))[ok])
-            parts["predicted"].append(((1 / lo - 1 / np.maximum(pred, 1e-9))
-                                       / (1 / lo - 1 / hi))[ok])
+            parts["position"].append(range_position(gt, lo, hi)[ok])
+            parts["predicted"].append(range_position(pred, lo, hi)[ok])
             parts["edge"].append(edge_distance(gt)[ok])
     if not parts["rel"]:
         raise SystemExit(f"no depth maps of {scenes} under {run}")
@@ -128,9 +141,7 @@ def bias_table(true_pos: np.ndarray, pred_pos: np.ndarray,
     print("|---|---:|---:|---:|---:|")
     for label, mask in bins:
         if mask.any():
-            diff = pred_pos[mask] - true_pos[mask]
-            print(f"| {label} | {mask.mean():.3f} | {np.median(pred_pos[mask]):.2f} | "
-                  f"{np.median(diff):+.3f} | {(np.abs(diff) < 0.02).mean():.2f} |")
+            print(f"| {label} | {mask.mean():.3f} | {bias_cells(true_pos[mask], pred_pos[mask])} |")
 
 
 def _ranges(values: np.ndarray, edges: list[float]) -> list[tuple[str, np.ndarray]]:

@@ -24,6 +24,7 @@ from aacvp_cli.data.datasets import (  # noqa: E402
     load_scene_arrays,
     reference_depth_range,
 )
+from benchmarks.error_breakdown import range_position  # noqa: E402
 
 EDGES = [-np.inf, 0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0, np.inf]
 
@@ -32,8 +33,7 @@ def positions(arrays: dict, ref: int) -> np.ndarray:
     """(N,) positions of the reference's true depth pixels in its training range."""
     lo, hi = reference_depth_range(arrays, ref, [])
     depth = arrays["depths"][ref]
-    depth = depth[depth > 0].astype(np.float64)
-    return (1 / lo - 1 / depth) / (1 / lo - 1 / hi)
+    return range_position(depth[depth > 0].astype(np.float64), lo, hi)
 
 
 def main() -> None:

@@ -26,6 +26,7 @@ from aacvp_cli.config import DepthConfig  # noqa: E402
 from aacvp_cli.data.datasets import SampleConfig, load_scene_arrays, make_sample  # noqa: E402
 from aacvp_cli.geometry.visibility import visible_count  # noqa: E402
 from aacvp_cli.network.checkpoint import load_model  # noqa: E402
+from benchmarks.error_breakdown import bias_cells, range_position  # noqa: E402
 
 EDGES = [-np.inf, 0.4, 0.6, 0.8, 0.9, np.inf]
 
@@ -49,9 +50,7 @@ def sample_positions(model, arrays: dict, ref: int, rng) -> tuple[np.ndarray, ..
     seen = visible_count(gt, Ks[0], poses[0], [(arrays["depths"][s], arrays["K"][s],
                                                  arrays["cam_from_world"][s]) for s in sources])
     ok = gt > 0
-    def position(d):
-        return (1 / lo - 1 / np.maximum(d, 1e-9)) / (1 / lo - 1 / hi)
-    return position(gt)[ok], position(pred)[ok], seen[ok]
+    return range_position(gt, lo, hi)[ok], range_position(pred, lo, hi)[ok], seen[ok]
 
 
 def main() -> None:
@@ -79,10 +78,8 @@ def main() -> None:
         for a, b in zip(EDGES[:-1], EDGES[1:], strict=True):
             m = keep & (true >= a) & (true < b)
             if m.any():
-                diff = pred[m] - true[m]
                 print(f"| {a:g} to {b:g} | {name} | {m.sum() / keep.sum():.3f} | "
-                      f"{np.median(pred[m]):.2f} | {np.median(diff):+.3f} | "
-                      f"{(np.abs(diff) < 0.02).mean():.2f} |")
+                      f"{bias_cells(true[m], pred[m])} |")
 
 
 if __name__ == "__main__":
