@@ -93,6 +93,10 @@ def train_command(
         "--coarse-ce", min=0.0, help="Weight of the cross-entropy of the coarse planes' "
         "probabilities against the true depth's plane, added to the depth loss (0: off).")
     ] = TRAIN.coarse_ce,
+    far_planes: Annotated[float, typer.Option(
+        "--far-planes", min=0.0, max=48.0, help="Let the coarse planes reach this many plane "
+        "spacings beyond the far end of each depth range, as `aacvp depth --far-planes` does "
+        "at inference (at most 5x it; 0: they end there).")] = TRAIN.far_planes,
     coarse_spacing: Annotated[str, typer.Option(
         "--coarse-spacing", help="Coarse planes uniform in inverse depth or in depth "
         "(recorded in the checkpoint, used again at inference).")
@@ -126,7 +130,7 @@ def train_command(
         seed=seed, device=device, train_scenes=scenes, object_scenes=object_scenes,
         max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
-        coarse_ce=coarse_ce, min_visible=min_visible, layout=layout,
+        coarse_ce=coarse_ce, min_visible=min_visible, far_planes=far_planes, layout=layout,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
         network=_network(coarse_spacing, level_norms, source_weights),

@@ -55,12 +55,15 @@ class TrainConfig:
     gt_tolerance: float = GT_BLOCK_TOLERANCE  # coarse ground truth: 2x2 blocks within this
     min_visible: int = 0  # dense ground truth only where that many sources see it (0: all)
     coarse_ce: float = 0.0  # weight of the coarse planes' cross-entropy (losses.py; 0: off)
+    far_planes: float = 0.0  # coarse planes this many spacings beyond the range (hypotheses.py)
     layout: str = "auto"  # memory layout, see LAYOUTS
 
     def __post_init__(self):
         if not 0.0 <= self.real_share <= 1.0:
             raise InputError(f"--real-share must be between 0 and 1, not {self.real_share}.")
         check_layout(self.layout)
+        if not 0.0 <= self.far_planes <= 48.0:
+            raise InputError(f"--far-planes must be between 0 and 48, not {self.far_planes}.")
         if self.loss_units not in LOSS_UNITS:
             raise InputError(f"loss units must be one of {', '.join(LOSS_UNITS)}, "
                              f"not {self.loss_units!r}.")

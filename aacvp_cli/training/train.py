@@ -36,6 +36,7 @@ from aacvp_cli.data.datasets import (
 from aacvp_cli.errors import AacvpError, InputError
 from aacvp_cli.network.checkpoint import model_from_payload, read_checkpoint, save_checkpoint
 from aacvp_cli.network.fast_inference import resolve_precision
+from aacvp_cli.network.hypotheses import far_end_beyond
 from aacvp_cli.network.model import AACVPMVSNet
 from aacvp_cli.training.config import TrainConfig, resolve_layout
 from aacvp_cli.training.losses import (
@@ -72,19 +73,33 @@ def collate(samples: list[dict[str, torch.Tensor]], device: torch.device) -> dic
     return {k: torch.stack([s[k] for s in samples]).to(device) for k in samples[0]}
 
 
+def sweep_far_end(depth_min: torch.Tensor, depth_max: torch.Tensor, planes: int,
+                  extra: float, inverse: bool) -> torch.Tensor:
+    """Per sample, the far end of the coarse sweep: ``far_end_beyond`` the range's far end by
+    ``extra`` plane spacings (``depth_max`` itself when ``extra`` is 0). Shapes: (B,) -> (B,)."""
+    if extra <= 0:
+        return depth_max
+    ends = [far_end_beyond(float(lo), float(hi), planes, extra, inverse)
+            for lo, hi in zip(depth_min.tolist(), depth_max.tolist(), strict=True)]
+    return torch.tensor(ends, dtype=depth_max.dtype, device=depth_max.device)
+
+
 def run_batch(model: AACVPMVSNet, batch: dict, cfg: TrainConfig):
     """Forward one batch; returns the model output, the ground-truth pyramid, the loss and
     the per-level losses (finest first)."""
     depth_cfg = DepthConfig().for_network(model.config)
+    inverse = bool(depth_cfg.inverse_depth)
+    far_end = sweep_far_end(batch["depth_min"], batch["depth_max"], depth_cfg.coarse_planes,
+                            cfg.far_planes, inverse)
     out = model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_min"],
-                batch["depth_max"], levels=cfg.levels, depth_config=depth_cfg)
+                far_end, levels=cfg.levels, depth_config=depth_cfg)
     gt = ground_truth_pyramid(batch["depth"], batch.get("sparse"), cfg.levels, cfg.gt_tolerance)
     loss, parts = multilevel_loss(
-        out["depths"], gt, batch["depth_min"], batch["depth_max"], depth_cfg.coarse_planes,
-        cfg.loss_units, out["hypotheses"], bool(depth_cfg.inverse_depth))
+        out["depths"], gt, batch["depth_min"], far_end, depth_cfg.coarse_planes,
+        cfg.loss_units, out["hypotheses"], inverse)
     if cfg.coarse_ce > 0:
-        ce = plane_classification_loss(out["probs"][-1], gt[-1], batch["depth_min"],
-                                       batch["depth_max"], bool(depth_cfg.inverse_depth))
+        ce = plane_classification_loss(out["probs"][-1], gt[-1], batch["depth_min"], far_end,
+                                       inverse)
         loss = loss + cfg.coarse_ce * ce
     return out, gt, loss, parts
 

@@ -227,3 +227,33 @@ def test_auto_layout_is_channels_last_volumes_for_cpu_float32_only():
     assert resolve_layout("all", fp32=False, device_type="cpu") == "all"
     with pytest.raises(InputError, match="--layout must be one of"):
         resolve_layout("nhwc", fp32=True, device_type="cpu")
+
+
+def test_far_planes_move_the_training_sweep_as_inference_does(tmp_path):
+    """--far-planes K at training: the coarse sweep ends ``far_end_beyond`` each sample's range
+    (the sweep ``aacvp depth --far-planes K`` searches), and 0 keeps it at the range's end."""
+    import dataclasses
+
+    from aacvp_cli.data.datasets import cache_scene
+    from aacvp_cli.network.hypotheses import far_end_beyond
+    from aacvp_cli.training.train import collate, run_batch
+
+    cfg = dataclasses.replace(_config(tmp_path, 1), size=(64, 48), batch_size=2)
+    for seed in range(2):
+        cache_scene(cfg.cache_dir, seed, 3, (64, 48))
+    ends = {}
+    for extra in (0.0, 2.0):
+        torch.manual_seed(0)
+        trainer = Trainer(dataclasses.replace(cfg, far_planes=extra))
+        trainer.refresh_scenes()
+        batch = collate(trainer.draw_batch()[0], trainer.device)
+        out, _, loss, _ = run_batch(trainer.model, batch, trainer.cfg)
+        assert torch.isfinite(loss)
+        coarse = out["hypotheses"][-1]  # (B, 48, h, w), nearest plane first
+        ends[extra] = coarse[:, -1, 0, 0]
+        assert torch.allclose(coarse[:, 0, 0, 0], batch["depth_min"].float(), rtol=1e-5)
+    lo, hi = batch["depth_min"].tolist(), batch["depth_max"].tolist()
+    assert torch.allclose(ends[0.0], torch.tensor(hi), rtol=1e-5)
+    beyond = [far_end_beyond(a, b, 48, 2.0, True) for a, b in zip(lo, hi, strict=True)]
+    assert torch.allclose(ends[2.0], torch.tensor(beyond), rtol=1e-5)
+    assert bool((ends[2.0] > ends[0.0] * 1.01).all())
