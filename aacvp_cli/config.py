@@ -59,7 +59,9 @@ class DepthConfig:
     within this many of its most probable one (``network.model.mode_expectation``; 0: over all
     planes, the paper's soft argmax, which training always uses); far_planes: at inference,
     the coarse planes reach this many of their spacings beyond the far end of the depth range
-    (``network.hypotheses.far_end_beyond``; 0: they end at it, as in training).
+    (``network.hypotheses.far_end_beyond``; 0: they end at it, as training does unless
+    ``aacvp train --far-planes``; 2 from session 19: the training projects chose it,
+    ``benchmarks/results_depth_settings.md``).
     """
 
     coarse_planes: int = 48
@@ -69,11 +71,11 @@ class DepthConfig:
     inverse_depth: bool | None = None
     confidence_mode: str = "finest"
     coarse_window: int = 0
-    far_planes: float = 0.0
+    far_planes: float = 2.0
 
     def to_dict(self) -> dict:
-        """The fields; ``refine_passes``, ``coarse_window`` and ``far_planes`` only when set, so
-        that the runs made before they existed keep their config hash (not recomputed)."""
+        """The fields; ``refine_passes``, ``coarse_window`` and ``far_planes`` only when not 0,
+        so that the runs made before they existed (all three 0) keep their config hash."""
         fields = asdict(self)
         for name in ("refine_passes", "coarse_window", "far_planes"):
             if not fields[name]:

@@ -64,7 +64,7 @@ CoarseWindowOpt = Annotated[int | None, typer.Option(
     "of its most probable one (default 0: the expectation over all planes, as the paper).")]
 FarPlanesOpt = Annotated[float | None, typer.Option(
     "--far-planes", help="Let the coarse planes reach this many plane spacings beyond the far "
-    "end of each depth range (at most 5x it; default 0: they end there, as in training).")]
+    "end of each depth range (at most 5x it; default 2; 0: they end there).")]
 NumSrcOpt = Annotated[int | None, typer.Option(
     "--num-src", help="Source views per reference (default 4, or the preset's).")]
 WeightsOpt = Annotated[

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from aacvp_cli.config import DepthConfig
 from aacvp_cli.inference import predict
 from aacvp_cli.inference.predict import predict_depth
 from aacvp_cli.inference.tiling import (
@@ -17,6 +18,7 @@ from aacvp_cli.inference.tiling import (
     tile_for_budget,
     volume_bytes,
 )
+from aacvp_cli.network.hypotheses import far_end_beyond
 from aacvp_cli.network.regularization import CostRegularizer
 from tests.inference.helpers import prepared, rig, view_inputs
 
@@ -77,13 +79,15 @@ def test_untiled_prediction_equals_the_network_forward():
     images, K, poses = rig(64, 88, views=3, seed=2)
     views = view_inputs(model, images, K, poses, levels=1)
     batch = torch.from_numpy(images).permute(0, 3, 1, 2)[None]
+    cfg = DepthConfig().for_network(model.config)  # the default sweep ends beyond the range
+    far = far_end_beyond(1.0, 4.0, cfg.coarse_planes, cfg.far_planes, cfg.inverse_depth)
     with torch.inference_mode():
         ours = predict_depth(model, views[0], views[1:], (1.0, 4.0), 1, budget_bytes=HUGE)
         ref = model(batch, torch.tensor(K, dtype=torch.float32).expand(1, 3, 3, 3),
                     torch.tensor(np.stack(poses), dtype=torch.float32)[None],
-                    torch.tensor([1.0]), torch.tensor([4.0]), levels=1)
+                    torch.tensor([1.0]), torch.tensor([far]), levels=1)
     expected = ref["depths"][0][0].numpy()
-    kept = (expected >= 0.75 * 1.0) & (expected <= 1.25 * 4.0)  # predict drops the rest
+    kept = (expected >= 0.75 * 1.0) & (expected <= 1.25 * far)  # predict drops the rest
     assert kept.mean() > 0.5
     assert np.all(ours.depth[~kept] == 0) and np.all(ours.confidence[~kept] == 0)
     assert _relative_agreement(ours.depth[kept], expected[kept], 1e-4) >= 0.999
@@ -153,7 +157,6 @@ def test_a_refine_pass_is_the_finest_level_again_around_the_first_depth(monkeypa
     """``refine_passes=1``: one more residual pass at the finest level, whose planes are
     centred on the first pass's depth; it changes the map, and the default config's record
     (hence every earlier run's config hash) does not mention it."""
-    from aacvp_cli.config import DepthConfig
 
     model, views = _small_rig(4)
     passes = []
@@ -184,7 +187,6 @@ def test_a_refine_pass_is_the_finest_level_again_around_the_first_depth(monkeypa
 def test_the_coarse_readout_is_the_mode_expectation_of_the_coarse_level(monkeypatch):
     """``coarse_window``: the coarse level's depth is ``mode_expectation`` of its probabilities
     (tiled or not), the finer levels keep the plain expectation, and 0 is the paper's readout."""
-    from aacvp_cli.config import DepthConfig
     from aacvp_cli.network.model import mode_expectation
 
     model, views = _small_rig(5)
@@ -225,9 +227,7 @@ def test_the_coarse_readout_is_the_mode_expectation_of_the_coarse_level(monkeypa
 
 def test_far_planes_move_the_last_coarse_plane_beyond_the_range(monkeypatch):
     """``far_planes``: the coarse sweep ends ``far_end_beyond`` the range's far end (the
-    finer levels search around the depth as always); 0 ends at the range."""
-    from aacvp_cli.config import DepthConfig
-    from aacvp_cli.network.hypotheses import far_end_beyond
+    finer levels search around the depth as always); the default is 2, 0 ends at the range."""
 
     model, views = _small_rig(6)
     coarse = []
@@ -240,11 +240,12 @@ def test_far_planes_move_the_last_coarse_plane_beyond_the_range(monkeypatch):
 
     monkeypatch.setattr(predict, "run_level", recording)
     with torch.inference_mode():
-        predict_depth(model, views[0], views[1:], (1.0, 4.0), 1, budget_bytes=HUGE)
-        predict_depth(model, views[0], views[1:], (1.0, 4.0), 1, DepthConfig(far_planes=2),
+        predict_depth(model, views[0], views[1:], (1.0, 4.0), 1, DepthConfig(far_planes=0),
                       budget_bytes=HUGE)
+        predict_depth(model, views[0], views[1:], (1.0, 4.0), 1, budget_bytes=HUGE)  # default 2
     plain, beyond = coarse
     assert plain[-1].item() == pytest.approx(4.0, rel=1e-5)
     assert beyond[-1].item() == pytest.approx(far_end_beyond(1.0, 4.0, 48, 2, True), rel=1e-5)
     assert beyond[0].item() == pytest.approx(1.0, rel=1e-5)
-    assert "far_planes" not in DepthConfig().to_dict()
+    assert DepthConfig().far_planes == 2.0 and DepthConfig().to_dict()["far_planes"] == 2.0
+    assert "far_planes" not in DepthConfig(far_planes=0).to_dict()  # runs made before it
