@@ -89,6 +89,10 @@ def train_command(
         "--min-visible", min=0, help="Supervise dense ground truth (synthetic scenes, --gt-depth, "
         "--mvsnet) only where at least this many of the sample's sources see the pixel; sparse "
         "points are kept (0: every pixel with depth).")] = TRAIN.min_visible,
+    min_visible_from: Annotated[float, typer.Option(
+        "--min-visible-from", min=0.0, max=1.0, help="Apply --min-visible only to the pixels "
+        "at least this far into the depth range (in 1/depth: 0 the near end, 1 the far end; "
+        "0: every pixel).")] = TRAIN.min_visible_from,
     coarse_ce: Annotated[float, typer.Option(
         "--coarse-ce", min=0.0, help="Weight of the cross-entropy of the coarse planes' "
         "probabilities against the true depth's plane, added to the depth loss (0: off).")
@@ -130,7 +134,8 @@ def train_command(
         seed=seed, device=device, train_scenes=scenes, object_scenes=object_scenes,
         max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
-        coarse_ce=coarse_ce, min_visible=min_visible, far_planes=far_planes, layout=layout,
+        coarse_ce=coarse_ce, min_visible=min_visible, min_visible_from=min_visible_from,
+        far_planes=far_planes, layout=layout,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
         network=_network(coarse_spacing, level_norms, source_weights),

@@ -76,7 +76,8 @@ def missing_seeds(cache: Path, seeds: range, family: str = "clutter") -> list[in
 @dataclass(frozen=True)
 class SampleConfig:
     """num_views: V (reference + sources); size: (W, H) of a sample; scale_jitter: max zoom;
-    min_visible: keep ground truth only where that many of the sample's sources see it."""
+    min_visible: keep ground truth only where that many of the sample's sources see it (and,
+    with ``min_visible_from``, only at that far into the range)."""
 
     num_views: int = 3
     size: tuple[int, int] = (160, 128)
@@ -87,6 +88,9 @@ class SampleConfig:
     #: (geometry/visibility.py, from every view's dense depth; 0: everywhere). Sparse depth
     #: (real projects' points) is kept as it is.
     min_visible: int = 0
+    #: ``min_visible`` only for the pixels at least this far into the depth range (position in
+    #: 1/depth: 0 the near end, 1 the far end; 0: every pixel).
+    min_visible_from: float = 0.0
 
 
 def load_scene_arrays(path: Path) -> dict[str, np.ndarray]:
@@ -201,7 +205,12 @@ def make_sample(
         poses = arrays["cam_from_world"]
         seen = visible_count(depth, Ks[0], poses[ref], [
             (arrays["depths"][s], arrays["K"][s], poses[s]) for s in sources])
-        depth = np.where(seen >= cfg.min_visible, depth, 0.0).astype(depth.dtype)
+        keep = seen >= cfg.min_visible
+        if cfg.min_visible_from > 0:
+            inv = np.where(depth > 0, 1.0 / np.maximum(depth, 1e-12), 0.0)
+            position = (1.0 / dmin - inv) / (1.0 / dmin - 1.0 / dmax)
+            keep |= position < cfg.min_visible_from
+        depth = np.where(keep, depth, 0.0).astype(depth.dtype)
     return {
         "images": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float(),
         "K": torch.from_numpy(np.stack(Ks)).float(),

@@ -54,6 +54,7 @@ class TrainConfig:
     loss_units: str = "planes"  # see training.losses
     gt_tolerance: float = GT_BLOCK_TOLERANCE  # coarse ground truth: 2x2 blocks within this
     min_visible: int = 0  # dense ground truth only where that many sources see it (0: all)
+    min_visible_from: float = 0.0  # ... only from this position in the range (1/depth; 0: all)
     coarse_ce: float = 0.0  # weight of the coarse planes' cross-entropy (losses.py; 0: off)
     far_planes: float = 0.0  # coarse planes this many spacings beyond the range (hypotheses.py)
     layout: str = "auto"  # memory layout, see LAYOUTS
@@ -62,6 +63,9 @@ class TrainConfig:
         if not 0.0 <= self.real_share <= 1.0:
             raise InputError(f"--real-share must be between 0 and 1, not {self.real_share}.")
         check_layout(self.layout)
+        if not 0.0 <= self.min_visible_from < 1.0:
+            raise InputError("--min-visible-from must be at least 0 and below 1, not "
+                             f"{self.min_visible_from}.")
         if not 0.0 <= self.far_planes <= 48.0:
             raise InputError(f"--far-planes must be between 0 and 48, not {self.far_planes}.")
         if self.loss_units not in LOSS_UNITS:

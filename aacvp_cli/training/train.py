@@ -235,7 +235,8 @@ class Trainer:
         # The photometric term needs each view's true brightness: no colour jitter then.
         sample_cfg = SampleConfig(self.cfg.num_views, self.cfg.size,
                                   colour_jitter=not photometric,
-                                  min_visible=self.cfg.min_visible)
+                                  min_visible=self.cfg.min_visible,
+                                  min_visible_from=self.cfg.min_visible_from)
         while len(samples) < self.cfg.batch_size:
             try:
                 samples.append(make_sample(self._draw_scene(real), sample_cfg, self.rng))

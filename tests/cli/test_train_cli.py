@@ -22,12 +22,12 @@ def test_recipe_options_reach_the_training_config(tmp_path, monkeypatch):
 
     monkeypatch.setattr(train_module, "train", fake_train)
     result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
-                 "--coarse-ce", "0.5", "--min-visible", "2", "--far-planes", "2", "--device", "cpu",
-                 "--source-weights")
+                 "--coarse-ce", "0.5", "--min-visible", "2", "--far-planes", "2",
+                 "--min-visible-from", "0.9", "--device", "cpu", "--source-weights")
     assert result.exit_code == 0, result.output
     cfg = seen["cfg"]
     assert cfg.coarse_ce == 0.5 and cfg.min_visible == 2 and cfg.far_planes == 2.0
-    assert cfg.device == "cpu"
+    assert cfg.min_visible_from == 0.9 and cfg.device == "cpu"
     assert cfg.network.source_weights
 
 

@@ -53,6 +53,25 @@ def test_visibility_mask_drops_only_pixels_too_few_sources_see(cached):
     assert 0 < int(two.sum()) < int(one.sum()) < int(known.sum())
 
 
+def test_visibility_mask_from_a_range_position_spares_the_nearer_pixels(cached):
+    """min_visible_from P: pixels nearer than position P of the range (in 1/depth) keep their
+    depth; the farther ones are masked exactly as min_visible alone masks them."""
+    draw = 3
+    full = make_sample(cached, SampleConfig(3, (64, 48), 1.25), np.random.default_rng(draw))
+    everywhere = make_sample(cached, SampleConfig(3, (64, 48), 1.25, min_visible=2),
+                             np.random.default_rng(draw))
+    depth, lo, hi = full["depth"], float(full["depth_min"]), float(full["depth_max"])
+    known = depth > 0
+    position = (1 / lo - 1 / depth.clamp(min=1e-9)) / (1 / lo - 1 / hi)
+    cut = float(position[known].median())
+    far = make_sample(cached, SampleConfig(3, (64, 48), 1.25, min_visible=2,
+                                           min_visible_from=cut), np.random.default_rng(draw))
+    kept, near = far["depth"] > 0, known & (position < cut)
+    assert torch.equal(kept[near], known[near])
+    assert torch.equal(kept[~near], (everywhere["depth"] > 0)[~near])
+    assert int((everywhere["depth"] > 0).sum()) < int(kept.sum()) < int(known.sum())
+
+
 def test_depth_pyramid_averages_consistent_blocks_and_drops_edges():
     depth = torch.ones(1, 4, 4)
     depth[:, :, 2:] = 2.0
