@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
+from aacvp_cli.errors import InputError
+
 
 @dataclass(frozen=True)
 class NetworkConfig:
@@ -42,6 +44,19 @@ class NetworkConfig:
 #: What a checkpoint's missing fields mean: the paper's single set of BatchNorm statistics and
 #: coarse planes uniform in depth (every checkpoint written before session 6).
 LEGACY_NETWORK = {"coarse_spacing": "depth", "level_norms": False}
+
+
+#: The most coarse plane spacings ``far_planes`` may add beyond a depth range.
+MAX_FAR_PLANES = 48.0
+
+
+def check_far_planes(value: float) -> float:
+    """``value`` as a float if it is a valid ``far_planes`` (0 to ``MAX_FAR_PLANES``), else an
+    ``InputError`` naming ``--far-planes``."""
+    if not 0.0 <= value <= MAX_FAR_PLANES:
+        raise InputError(f"--far-planes takes plane spacings between 0 and {MAX_FAR_PLANES:g}, "
+                         f"not {value}.")
+    return float(value)
 
 
 @dataclass(frozen=True)

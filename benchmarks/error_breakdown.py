@@ -32,6 +32,7 @@ import pycolmap
 
 from aacvp_cli.evaluation.maps import read_depth
 from aacvp_cli.geometry.visibility import visible_count
+from aacvp_cli.scene.ranges import range_position
 
 EDGE_JUMP = 0.10
 
@@ -49,12 +50,6 @@ def edge_distance(gt: np.ndarray) -> np.ndarray:
     jump[:, 1:] |= np.abs(np.diff(log_depth, axis=1)) > np.log1p(EDGE_JUMP)
     jump[1:, :] |= np.abs(np.diff(log_depth, axis=0)) > np.log1p(EDGE_JUMP)
     return cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 3)
-
-
-def range_position(depth: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Where ``depth`` sits in the range ``lo``-``hi``, uniform in 1/depth as the coarse planes
-    are placed: 0 at the near end, 1 at the far end (same shape; depth floored at 1e-9)."""
-    return (1 / lo - 1 / np.maximum(depth, 1e-9)) / (1 / lo - 1 / hi)
 
 
 def bias_cells(true_pos: np.ndarray, pred_pos: np.ndarray) -> str:

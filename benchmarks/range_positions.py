@@ -24,7 +24,7 @@ from aacvp_cli.data.datasets import (  # noqa: E402
     load_scene_arrays,
     reference_depth_range,
 )
-from benchmarks.error_breakdown import range_position  # noqa: E402
+from aacvp_cli.scene.ranges import range_position  # noqa: E402
 
 EDGES = [-np.inf, 0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0, np.inf]
 

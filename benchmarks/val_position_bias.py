@@ -28,8 +28,9 @@ from aacvp_cli.config import DepthConfig  # noqa: E402
 from aacvp_cli.data.datasets import SampleConfig, load_scene_arrays, make_sample  # noqa: E402
 from aacvp_cli.geometry.visibility import visible_count  # noqa: E402
 from aacvp_cli.network.checkpoint import load_model  # noqa: E402
+from aacvp_cli.scene.ranges import range_position  # noqa: E402
 from aacvp_cli.training.train import sweep_far_end  # noqa: E402
-from benchmarks.error_breakdown import bias_cells, range_position  # noqa: E402
+from benchmarks.error_breakdown import bias_cells  # noqa: E402
 
 EDGES = [-np.inf, 0.4, 0.6, 0.8, 0.9, np.inf]
 

@@ -79,7 +79,7 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
     ``coarse_window`` and ``far_planes`` (the plane search) and every other option that was
     given (not None), named as its config field. Both commands call this, so an option is
     translated in one place."""
-    from aacvp_cli.config import INFERENCE_PRESETS
+    from aacvp_cli.config import INFERENCE_PRESETS, check_far_planes
 
     if preset not in INFERENCE_PRESETS:
         raise InputError(f"--preset must be one of {', '.join(INFERENCE_PRESETS)}, not "
@@ -105,10 +105,7 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
                              f"{coarse_window}.")
         search["coarse_window"] = coarse_window
     if far_planes is not None:
-        if not 0 <= far_planes <= 48:
-            raise InputError(f"--far-planes takes plane spacings between 0 and 48, not "
-                             f"{far_planes}.")
-        search["far_planes"] = float(far_planes)
+        search["far_planes"] = check_far_planes(far_planes)
     if search:
         given["depth"] = dataclasses.replace(INFERENCE_PRESETS[preset].depth, **search)
     return dataclasses.replace(INFERENCE_PRESETS[preset], levels=_auto_or_int(levels, "--levels"),

@@ -90,7 +90,7 @@ def train_command(
         "--mvsnet) only where at least this many of the sample's sources see the pixel; sparse "
         "points are kept (0: every pixel with depth).")] = TRAIN.min_visible,
     min_visible_from: Annotated[float, typer.Option(
-        "--min-visible-from", min=0.0, max=1.0, help="Apply --min-visible only to the pixels "
+        "--min-visible-from", help="Apply --min-visible only to the pixels "
         "at least this far into the depth range (in 1/depth: 0 the near end, 1 the far end; "
         "0: every pixel).")] = TRAIN.min_visible_from,
     coarse_ce: Annotated[float, typer.Option(
@@ -98,7 +98,7 @@ def train_command(
         "probabilities against the true depth's plane, added to the depth loss (0: off).")
     ] = TRAIN.coarse_ce,
     far_planes: Annotated[float, typer.Option(
-        "--far-planes", min=0.0, max=48.0, help="Let the coarse planes reach this many plane "
+        "--far-planes", help="Let the coarse planes reach this many plane "
         "spacings beyond the far end of each depth range, as `aacvp depth --far-planes` does "
         "at inference (at most 5x it; 0: they end there).")] = TRAIN.far_planes,
     coarse_spacing: Annotated[str, typer.Option(

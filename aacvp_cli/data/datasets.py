@@ -23,7 +23,7 @@ import torch
 from aacvp_cli.geometry.camera import resize_nearest
 from aacvp_cli.geometry.visibility import visible_count
 from aacvp_cli.io.atomic import atomic_open
-from aacvp_cli.scene.ranges import depth_range_from_depths
+from aacvp_cli.scene.ranges import depth_range_from_depths, range_position
 from aacvp_cli.scene.views import score_matrix, select_from_scores
 
 
@@ -207,9 +207,7 @@ def make_sample(
             (arrays["depths"][s], arrays["K"][s], poses[s]) for s in sources])
         keep = seen >= cfg.min_visible
         if cfg.min_visible_from > 0:
-            inv = np.where(depth > 0, 1.0 / np.maximum(depth, 1e-12), 0.0)
-            position = (1.0 / dmin - inv) / (1.0 / dmin - 1.0 / dmax)
-            keep |= position < cfg.min_visible_from
+            keep |= range_position(depth, dmin, dmax) < cfg.min_visible_from
         depth = np.where(keep, depth, 0.0).astype(depth.dtype)
     return {
         "images": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float(),

@@ -52,6 +52,12 @@ class DepthRange:
         return (self.dmin, self.dmax)
 
 
+def range_position(depth: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Where ``depth`` sits in the range ``lo``-``hi``, uniform in 1/depth as the coarse planes
+    are placed: 0 at the near end, 1 at the far end (same shape; depth floored at 1e-9)."""
+    return (1 / lo - 1 / np.maximum(depth, 1e-9)) / (1 / lo - 1 / hi)
+
+
 def depth_range_from_depths(
     z: np.ndarray,
     low: float = DEFAULT_LOW_PERCENT,

@@ -6,7 +6,7 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from aacvp_cli.config import NetworkConfig
+from aacvp_cli.config import NetworkConfig, check_far_planes
 from aacvp_cli.errors import InputError
 
 LOSS_UNITS = ("planes", "relative", "range")
@@ -66,8 +66,7 @@ class TrainConfig:
         if not 0.0 <= self.min_visible_from < 1.0:
             raise InputError("--min-visible-from must be at least 0 and below 1, not "
                              f"{self.min_visible_from}.")
-        if not 0.0 <= self.far_planes <= 48.0:
-            raise InputError(f"--far-planes must be between 0 and 48, not {self.far_planes}.")
+        check_far_planes(self.far_planes)
         if self.loss_units not in LOSS_UNITS:
             raise InputError(f"loss units must be one of {', '.join(LOSS_UNITS)}, "
                              f"not {self.loss_units!r}.")

@@ -49,3 +49,12 @@ def test_pseudo_labels_without_their_projects_are_one_sentence(tmp_path):
                  "--device", "cpu", "--project", tmp_path / "a", "--pseudo-labels",
                  tmp_path / "r1", "--pseudo-labels", tmp_path / "r2")
     assert_input_error(result, "pairs with --project")
+
+
+@pytest.mark.parametrize("args", [["--far-planes", "49"], ["--far-planes", "-1"],
+                                  ["--min-visible-from", "1"], ["--min-visible-from", "-0.5"]])
+def test_recipe_values_out_of_range_are_one_sentence(tmp_path, args):
+    result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
+                 "--device", "cpu", *args)
+    assert_input_error(result, args[0])
+    assert not (tmp_path / "run" / "train_config.json").exists()
