@@ -4,7 +4,9 @@
   source features there and adds the group correlation to the volume in one pass, so the
   (B, C, D, H, W) warped volume of ``warp_features`` is never made;
 - ``local_attention``: the attention layer's neighbourhood softmax in one pass per pixel,
-  instead of nine shifted copies of the key and value maps.
+  instead of nine shifted copies of the key and value maps;
+- ``conv3d_single``: the U-Net's last layer (3x3x3, 16 channels to 1 logit), which oneDNN
+  runs at a few GFLOP/s (about 5x faster on the 2-core AMD EPYC, float32).
 
 The extension is compiled with
 ``torch.utils.cpp_extension`` the first time it is needed (about a minute, then cached per
@@ -154,3 +156,26 @@ def local_attention(qkv: torch.Tensor, rel: torch.Tensor, kernel_size: int,
         kernel_size, heads,
     )
     return out.permute(0, 3, 1, 2)
+
+
+def conv3d_single_applicable(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether ``conv3d_single`` can serve this convolution: CPU, no autograd, float32, one
+    output channel, a 3x3x3 kernel over at most 64 channels (the kernel's limits)."""
+    return (
+        x.dtype == torch.float32 and weight.dtype == torch.float32
+        and tuple(weight.shape[0:1]) == (1,) and tuple(weight.shape[2:]) == (3, 3, 3)
+        and weight.shape[1] <= 64 and usable(x)
+    )
+
+
+def conv3d_single(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``F.conv3d(x, weight, bias, padding=1)`` for a single output channel.
+
+    Shapes: x (B, C, D, H, W) float32 (``channels_last_3d`` memory saves a copy); weight
+    (1, C, 3, 3, 3); bias (1,) or None -> (B, 1, D, H, W) float32.
+    """
+    volume = x.permute(0, 2, 3, 4, 1).contiguous()  # NDHWC: a view of channels_last_3d
+    taps = weight[0].permute(1, 2, 3, 0).reshape(27, -1).float().contiguous()  # (27, C)
+    out = load_kernel().conv3d_single(volume, taps, 0.0 if bias is None else float(bias[0]))
+    return out[:, None]
+

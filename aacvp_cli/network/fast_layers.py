@@ -13,7 +13,8 @@ is on, so nothing here can change training.
   autocast dtype (bfloat16; the weights cast once). PyTorch's heuristic sends 3D
   convolutions with few channels or a small volume (4 -> 16, 32 -> 32 at D = 4, every
   transposed one) to a slow im2col kernel (5-15 GFLOP/s on this machine); these call oneDNN
-  directly, with bias and ReLU fused (BatchNorm must be folded).
+  directly, with bias and ReLU fused (BatchNorm must be folded). In float32 the logits
+  (16 -> 1), which oneDNN itself runs slowly, go to ``cpu_kernels`` where it is built.
 - ``FusedConvLeakyReLU2d``: the feature extractor's 3x3 convolutions with their LeakyReLU
   fused into the same oneDNN call (CPU only; one pass over the 64-channel maps fewer).
 """
@@ -80,9 +81,10 @@ class FusedConvReLU3d(ConvBnReLU3d):
     """``ConvBnReLU3d`` with its BatchNorm folded: one oneDNN conv + bias + ReLU."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        dtype = _onednn_dtype(x, self[0])
+        conv = self[0]
+        dtype = _onednn_dtype(x, conv)
         if isinstance(self[1], nn.Identity) and dtype is not None:
-            return _pointwise_conv(x, self[0], dtype, "relu")
+            return _pointwise_conv(x, conv, dtype, "relu")
         return super().forward(x)
 
 
@@ -103,13 +105,23 @@ class FusedDeconvReLU3d(DeconvBnReLU3d):
 
 
 class OneDnnConv3d(nn.Conv3d):
-    """``nn.Conv3d`` (zero padding) through oneDNN in CPU inference."""
+    """``nn.Conv3d`` (zero padding) through oneDNN in CPU inference; a 3x3x3 one with a single
+    output channel (the U-Net's logits) in float32 through ``cpu_kernels.conv3d_single``
+    instead, where oneDNN is slowest (about 9 GFLOP/s against 90 for 16 -> 16 here)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         dtype = _onednn_dtype(x, self)
         if self.padding_mode == "zeros" and dtype is not None:
+            if dtype == torch.float32 and self._single_output() \
+                    and cpu_kernels.conv3d_single_applicable(x, self.weight):
+                return cpu_kernels.conv3d_single(x, self.weight, self.bias)
             return _pointwise_conv(x, self, dtype, "none")
         return super().forward(x)
+
+    def _single_output(self) -> bool:
+        return (self.out_channels == 1 and self.groups == 1 and self.kernel_size == (3, 3, 3)
+                and self.padding == (1, 1, 1) and self.stride == (1, 1, 1)
+                and self.dilation == (1, 1, 1))
 
 
 class FusedConvLeakyReLU2d(nn.Conv2d):

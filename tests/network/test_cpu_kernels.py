@@ -107,3 +107,33 @@ def test_layers_beyond_the_kernels_limits_run_the_tensor_code():
         inputs = _sweep_inputs(b=1, c=80, d=2, sources=1)  # the kernel takes C <= 64
         assert not cpu_kernels.gwc_applicable(inputs[0], inputs[1], 4)
         assert build_cost_volume(*inputs, groups=4).shape == (1, 4, 2, 23, 31)
+
+
+@needs_kernels
+@pytest.mark.parametrize("shape", [(1, 16, 1, 1, 1), (1, 16, 2, 3, 2), (2, 16, 3, 4, 5),
+                                   (1, 16, 3, 5, 14), (3, 16, 1, 2, 6), (1, 8, 2, 3, 7)])
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_one_channel_convolution_equals_conv3d(shape, channels_last):
+    """Rows shorter than, equal to and longer than the four-voxel blocks, every border case;
+    16 channels (the blocked path) and 8 (the generic one), either memory layout."""
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn(shape, generator=gen)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+    conv = torch.nn.Conv3d(shape[1], 1, 3, padding=1)
+    with torch.inference_mode():
+        expected = torch.nn.functional.conv3d(x, conv.weight, conv.bias, padding=1)
+        assert cpu_kernels.conv3d_single_applicable(x, conv.weight)
+        out = cpu_kernels.conv3d_single(x, conv.weight, conv.bias)
+    assert out.shape == expected.shape
+    torch.testing.assert_close(out, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_one_channel_convolution_is_not_taken_beyond_its_case():
+    x = torch.randn(1, 16, 2, 3, 4)
+    assert not cpu_kernels.conv3d_single_applicable(x, torch.randn(2, 16, 3, 3, 3))
+    assert not cpu_kernels.conv3d_single_applicable(x, torch.randn(1, 16, 1, 3, 3))
+    assert not cpu_kernels.conv3d_single_applicable(x.double(), torch.randn(1, 16, 3, 3, 3))
+    with torch.enable_grad():
+        assert not cpu_kernels.conv3d_single_applicable(x.requires_grad_(),
+                                                        torch.randn(1, 16, 3, 3, 3))

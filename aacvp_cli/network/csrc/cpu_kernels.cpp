@@ -17,9 +17,14 @@
 // Shapes: qkv (B, H, W, 3C) contiguous (query, key, value channels); rel (k * k, C) float32
 // relative embedding; -> (B, H, W, C) in qkv's dtype. Neighbours outside the image are left
 // out of the softmax.
+//
+// conv3d_single: a 3x3x3 convolution (zero padding) to one output channel.
+// Shapes: x (B, D, H, W, C) contiguous float32 (channels-last); weight (27, C), taps in
+// (kd, kh, kw) order; -> (B, D, H, W).
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 #include <cmath>
+#include <cstring>
 #include <vector>
 
 // CT, GT > 0: channel and group counts known at compile time (the loops vectorise); 0: read
@@ -204,7 +209,141 @@ torch::Tensor local_attention(const torch::Tensor& qkv, const torch::Tensor& rel
   return out;
 }
 
+// A 3x3x3 convolution (zero padding, stride 1) with one output channel, on a channels-last
+// volume: each output voxel sums its 27 neighbours' C-channel dot products with the weight.
+// oneDNN runs this layer (the U-Net's logits) at a few GFLOP/s. The generic path keeps one
+// accumulator of C floats per voxel; for C = 16 four neighbouring voxels of a row share each
+// tap's weights (eight 8-float vector accumulators, GCC / Clang vector extensions).
+typedef float v8f __attribute__((vector_size(32)));
+
+static inline v8f load8(const float* p) {
+  v8f v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+
+static inline float lanes_sum(v8f v) {
+  float s = 0.0f;
+  for (int i = 0; i < 8; ++i) s += v[i];
+  return s;
+}
+
+void conv_single_generic(const torch::Tensor& x, const torch::Tensor& weight, double bias,
+                         torch::Tensor out) {
+  const int64_t B = x.size(0), D = x.size(1), H = x.size(2), W = x.size(3), C = x.size(4);
+  const float* x_p = x.data_ptr<float>();
+  const float* w_p = weight.data_ptr<float>();
+  float* out_p = out.data_ptr<float>();
+  const float b0 = static_cast<float>(bias);
+  at::parallel_for(0, B * D * H, 1, [&](int64_t begin, int64_t end) {
+    float acc[64];
+    for (int64_t row = begin; row < end; ++row) {
+      const int64_t h = row % H, d = (row / H) % D, b = row / (H * D);
+      for (int64_t w = 0; w < W; ++w) {
+        for (int64_t c = 0; c < C; ++c) acc[c] = 0.0f;
+        for (int64_t kd = 0; kd < 3; ++kd) {
+          const int64_t dd = d + kd - 1;
+          if (dd < 0 || dd >= D) continue;
+          for (int64_t kh = 0; kh < 3; ++kh) {
+            const int64_t hh = h + kh - 1;
+            if (hh < 0 || hh >= H) continue;
+            const float* line = x_p + ((b * D + dd) * H + hh) * W * C;
+            for (int64_t kw = 0; kw < 3; ++kw) {
+              const int64_t ww = w + kw - 1;
+              if (ww < 0 || ww >= W) continue;
+              const float* px = line + ww * C;
+              const float* wt = w_p + ((kd * 3 + kh) * 3 + kw) * C;
+#pragma omp simd
+              for (int64_t c = 0; c < C; ++c) acc[c] += px[c] * wt[c];
+            }
+          }
+        }
+        float sum = b0;
+        for (int64_t c = 0; c < C; ++c) sum += acc[c];
+        out_p[row * W + w] = sum;
+      }
+    }
+  });
+}
+
+void conv_single_16(const torch::Tensor& x, const torch::Tensor& weight, double bias,
+                    torch::Tensor out) {
+  constexpr int64_t C = 16, BLOCK = 4;
+  const int64_t B = x.size(0), D = x.size(1), H = x.size(2), W = x.size(3);
+  const float* x_p = x.data_ptr<float>();
+  const float* w_p = weight.data_ptr<float>();
+  float* out_p = out.data_ptr<float>();
+  const float b0 = static_cast<float>(bias);
+  at::parallel_for(0, B * D * H, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t row = begin; row < end; ++row) {
+      const int64_t h = row % H, d = (row / H) % D, b = row / (H * D);
+      const float* lines[9];  // the input rows (d + kd - 1, h + kh - 1) inside the volume
+      const float* taps[9];   // their weights, 3 x C floats (kw = 0, 1, 2)
+      int n = 0;
+      for (int64_t kd = 0; kd < 3; ++kd) {
+        const int64_t dd = d + kd - 1;
+        if (dd < 0 || dd >= D) continue;
+        for (int64_t kh = 0; kh < 3; ++kh) {
+          const int64_t hh = h + kh - 1;
+          if (hh < 0 || hh >= H) continue;
+          lines[n] = x_p + ((b * D + dd) * H + hh) * W * C;
+          taps[n++] = w_p + (kd * 3 + kh) * 3 * C;
+        }
+      }
+      float* o = out_p + row * W;
+      auto voxel = [&](int64_t w) {  // any w, with the row's ends zero-padded
+        v8f lo = {}, hi = {};
+        for (int l = 0; l < n; ++l) {
+          for (int64_t kw = 0; kw < 3; ++kw) {
+            const int64_t ww = w + kw - 1;
+            if (ww < 0 || ww >= W) continue;
+            const float* px = lines[l] + ww * C;
+            const float* wt = taps[l] + kw * C;
+            lo += load8(px) * load8(wt);
+            hi += load8(px + 8) * load8(wt + 8);
+          }
+        }
+        return lanes_sum(lo + hi) + b0;
+      };
+      o[0] = voxel(0);
+      int64_t w = 1;
+      for (; w + BLOCK <= W - 1; w += BLOCK) {  // every neighbour inside the row
+        v8f lo[BLOCK] = {}, hi[BLOCK] = {};
+        for (int l = 0; l < n; ++l) {
+          for (int64_t kw = 0; kw < 3; ++kw) {
+            const v8f wlo = load8(taps[l] + kw * C), whi = load8(taps[l] + kw * C + 8);
+            const float* px = lines[l] + (w + kw - 1) * C;
+            for (int64_t j = 0; j < BLOCK; ++j) {
+              lo[j] += load8(px + j * C) * wlo;
+              hi[j] += load8(px + j * C + 8) * whi;
+            }
+          }
+        }
+        for (int64_t j = 0; j < BLOCK; ++j) o[w + j] = lanes_sum(lo[j] + hi[j]) + b0;
+      }
+      for (; w < W; ++w) o[w] = voxel(w);
+    }
+  });
+}
+
+torch::Tensor conv3d_single(const torch::Tensor& x, const torch::Tensor& weight, double bias) {
+  TORCH_CHECK(x.dim() == 5 && x.is_contiguous() && weight.is_contiguous(),
+              "contiguous (B, D, H, W, C) volume and (27, C) weight expected");
+  TORCH_CHECK(x.scalar_type() == torch::kFloat32 && weight.scalar_type() == torch::kFloat32,
+              "float32 expected");
+  TORCH_CHECK(x.size(4) <= 64 && weight.size(0) == 27 && weight.size(1) == x.size(4),
+              "at most 64 channels and a 3x3x3 kernel");
+  auto out = torch::empty({x.size(0), x.size(1), x.size(2), x.size(3)}, x.options());
+  if (x.size(4) == 16) {
+    conv_single_16(x, weight, bias, out);
+  } else {
+    conv_single_generic(x, weight, bias, out);
+  }
+  return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gwc_accumulate", &gwc_accumulate, "fused plane sweep + group-wise correlation");
   m.def("local_attention", &local_attention, "local self-attention after the projections");
+  m.def("conv3d_single", &conv3d_single, "3x3x3 convolution to one channel, channels-last");
 }
