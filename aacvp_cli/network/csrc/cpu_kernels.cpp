@@ -213,7 +213,8 @@ torch::Tensor local_attention(const torch::Tensor& qkv, const torch::Tensor& rel
 // volume: each output voxel sums its 27 neighbours' C-channel dot products with the weight.
 // oneDNN runs this layer (the U-Net's logits) at a few GFLOP/s. The generic path keeps one
 // accumulator of C floats per voxel; for C = 16 four neighbouring voxels of a row share each
-// tap's weights (eight 8-float vector accumulators, GCC / Clang vector extensions).
+// tap's weights (eight 8-float vector accumulators, GCC / Clang vector extensions), and only
+// the row's two end voxels take the generic path.
 typedef float v8f __attribute__((vector_size(32)));
 
 static inline v8f load8(const float* p) {
@@ -228,6 +229,47 @@ static inline float lanes_sum(v8f v) {
   return s;
 }
 
+// The input rows (d + kd - 1, h + kh - 1) around output row `row` = (b, d, h) that lie inside
+// the volume, and the weights of each one's three taps (3 x C floats, kw = 0, 1, 2); returns
+// how many (at most 9): rows outside are the zero padding.
+static int row_neighbours(const float* x_p, const float* w_p, int64_t row, int64_t D,
+                          int64_t H, int64_t W, int64_t C, const float* lines[9],
+                          const float* taps[9]) {
+  const int64_t h = row % H, d = (row / H) % D, b = row / (H * D);
+  int n = 0;
+  for (int64_t kd = 0; kd < 3; ++kd) {
+    const int64_t dd = d + kd - 1;
+    if (dd < 0 || dd >= D) continue;
+    for (int64_t kh = 0; kh < 3; ++kh) {
+      const int64_t hh = h + kh - 1;
+      if (hh < 0 || hh >= H) continue;
+      lines[n] = x_p + ((b * D + dd) * H + hh) * W * C;
+      taps[n++] = w_p + (kd * 3 + kh) * 3 * C;
+    }
+  }
+  return n;
+}
+
+// Output voxel w of a row from its neighbour rows (``row_neighbours``), the row's ends
+// zero-padded; `acc` is scratch for C floats.
+static inline float voxel_sum(const float* const* lines, const float* const* taps, int n,
+                              int64_t w, int64_t W, int64_t C, float* acc) {
+  for (int64_t c = 0; c < C; ++c) acc[c] = 0.0f;
+  for (int l = 0; l < n; ++l) {
+    for (int64_t kw = 0; kw < 3; ++kw) {
+      const int64_t ww = w + kw - 1;
+      if (ww < 0 || ww >= W) continue;
+      const float* px = lines[l] + ww * C;
+      const float* wt = taps[l] + kw * C;
+#pragma omp simd
+      for (int64_t c = 0; c < C; ++c) acc[c] += px[c] * wt[c];
+    }
+  }
+  float sum = 0.0f;
+  for (int64_t c = 0; c < C; ++c) sum += acc[c];
+  return sum;
+}
+
 void conv_single_generic(const torch::Tensor& x, const torch::Tensor& weight, double bias,
                          torch::Tensor out) {
   const int64_t B = x.size(0), D = x.size(1), H = x.size(2), W = x.size(3), C = x.size(4);
@@ -237,30 +279,12 @@ void conv_single_generic(const torch::Tensor& x, const torch::Tensor& weight, do
   const float b0 = static_cast<float>(bias);
   at::parallel_for(0, B * D * H, 1, [&](int64_t begin, int64_t end) {
     float acc[64];
+    const float* lines[9];
+    const float* taps[9];
     for (int64_t row = begin; row < end; ++row) {
-      const int64_t h = row % H, d = (row / H) % D, b = row / (H * D);
+      const int n = row_neighbours(x_p, w_p, row, D, H, W, C, lines, taps);
       for (int64_t w = 0; w < W; ++w) {
-        for (int64_t c = 0; c < C; ++c) acc[c] = 0.0f;
-        for (int64_t kd = 0; kd < 3; ++kd) {
-          const int64_t dd = d + kd - 1;
-          if (dd < 0 || dd >= D) continue;
-          for (int64_t kh = 0; kh < 3; ++kh) {
-            const int64_t hh = h + kh - 1;
-            if (hh < 0 || hh >= H) continue;
-            const float* line = x_p + ((b * D + dd) * H + hh) * W * C;
-            for (int64_t kw = 0; kw < 3; ++kw) {
-              const int64_t ww = w + kw - 1;
-              if (ww < 0 || ww >= W) continue;
-              const float* px = line + ww * C;
-              const float* wt = w_p + ((kd * 3 + kh) * 3 + kw) * C;
-#pragma omp simd
-              for (int64_t c = 0; c < C; ++c) acc[c] += px[c] * wt[c];
-            }
-          }
-        }
-        float sum = b0;
-        for (int64_t c = 0; c < C; ++c) sum += acc[c];
-        out_p[row * W + w] = sum;
+        out_p[row * W + w] = voxel_sum(lines, taps, n, w, W, C, acc) + b0;
       }
     }
   });
@@ -275,37 +299,13 @@ void conv_single_16(const torch::Tensor& x, const torch::Tensor& weight, double 
   float* out_p = out.data_ptr<float>();
   const float b0 = static_cast<float>(bias);
   at::parallel_for(0, B * D * H, 1, [&](int64_t begin, int64_t end) {
+    float acc[C];
+    const float* lines[9];
+    const float* taps[9];
     for (int64_t row = begin; row < end; ++row) {
-      const int64_t h = row % H, d = (row / H) % D, b = row / (H * D);
-      const float* lines[9];  // the input rows (d + kd - 1, h + kh - 1) inside the volume
-      const float* taps[9];   // their weights, 3 x C floats (kw = 0, 1, 2)
-      int n = 0;
-      for (int64_t kd = 0; kd < 3; ++kd) {
-        const int64_t dd = d + kd - 1;
-        if (dd < 0 || dd >= D) continue;
-        for (int64_t kh = 0; kh < 3; ++kh) {
-          const int64_t hh = h + kh - 1;
-          if (hh < 0 || hh >= H) continue;
-          lines[n] = x_p + ((b * D + dd) * H + hh) * W * C;
-          taps[n++] = w_p + (kd * 3 + kh) * 3 * C;
-        }
-      }
+      const int n = row_neighbours(x_p, w_p, row, D, H, W, C, lines, taps);
       float* o = out_p + row * W;
-      auto voxel = [&](int64_t w) {  // any w, with the row's ends zero-padded
-        v8f lo = {}, hi = {};
-        for (int l = 0; l < n; ++l) {
-          for (int64_t kw = 0; kw < 3; ++kw) {
-            const int64_t ww = w + kw - 1;
-            if (ww < 0 || ww >= W) continue;
-            const float* px = lines[l] + ww * C;
-            const float* wt = taps[l] + kw * C;
-            lo += load8(px) * load8(wt);
-            hi += load8(px + 8) * load8(wt + 8);
-          }
-        }
-        return lanes_sum(lo + hi) + b0;
-      };
-      o[0] = voxel(0);
+      o[0] = voxel_sum(lines, taps, n, 0, W, C, acc) + b0;
       int64_t w = 1;
       for (; w + BLOCK <= W - 1; w += BLOCK) {  // every neighbour inside the row
         v8f lo[BLOCK] = {}, hi[BLOCK] = {};
@@ -321,7 +321,7 @@ void conv_single_16(const torch::Tensor& x, const torch::Tensor& weight, double 
         }
         for (int64_t j = 0; j < BLOCK; ++j) o[w + j] = lanes_sum(lo[j] + hi[j]) + b0;
       }
-      for (; w < W; ++w) o[w] = voxel(w);
+      for (; w < W; ++w) o[w] = voxel_sum(lines, taps, n, w, W, C, acc) + b0;
     }
   });
 }
