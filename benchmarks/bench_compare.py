@@ -99,15 +99,14 @@ def main() -> None:
         tree = Path(tmp) / "rev"
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree),
                         args.rev], check=True, capture_output=True)
-        short = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", args.rev],
-                               check=True, capture_output=True, text=True).stdout.strip()
         # "checkout": this working tree, uncommitted changes included; REV by its short hash
         # (so ``HEAD`` as REV gets a row of its own)
-        label_rev = short
+        short = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", args.rev],
+                               check=True, capture_output=True, text=True).stdout.strip()
         try:
-            rows = {"checkout": [], label_rev: []}
+            rows = {"checkout": [], short: []}
             for _ in range(args.repeats):
-                for label, code in (("checkout", REPO), (label_rev, tree)):
+                for label, code in (("checkout", REPO), (short, tree)):
                     rows[label].append(run_once(code, args.project, refs, args.threads,
                                                 Path(tmp) / label, args.precision))
         finally:

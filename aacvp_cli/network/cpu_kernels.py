@@ -163,7 +163,7 @@ def conv3d_single_applicable(x: torch.Tensor, weight: torch.Tensor) -> bool:
     output channel, a 3x3x3 kernel over at most 64 channels (the kernel's limits)."""
     return (
         x.dtype == torch.float32 and weight.dtype == torch.float32
-        and tuple(weight.shape[0:1]) == (1,) and tuple(weight.shape[2:]) == (3, 3, 3)
+        and weight.shape[0] == 1 and tuple(weight.shape[2:]) == (3, 3, 3)
         and weight.shape[1] <= 64 and usable(x)
     )
 
@@ -175,7 +175,6 @@ def conv3d_single(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | No
     (1, C, 3, 3, 3); bias (1,) or None -> (B, 1, D, H, W) float32.
     """
     volume = x.permute(0, 2, 3, 4, 1).contiguous()  # NDHWC: a view of channels_last_3d
-    taps = weight[0].permute(1, 2, 3, 0).reshape(27, -1).float().contiguous()  # (27, C)
+    taps = weight[0].permute(1, 2, 3, 0).reshape(27, -1).contiguous()  # (27, C)
     out = load_kernel().conv3d_single(volume, taps, 0.0 if bias is None else float(bias[0]))
     return out[:, None]
-

@@ -81,10 +81,9 @@ class FusedConvReLU3d(ConvBnReLU3d):
     """``ConvBnReLU3d`` with its BatchNorm folded: one oneDNN conv + bias + ReLU."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        conv = self[0]
-        dtype = _onednn_dtype(x, conv)
+        dtype = _onednn_dtype(x, self[0])
         if isinstance(self[1], nn.Identity) and dtype is not None:
-            return _pointwise_conv(x, conv, dtype, "relu")
+            return _pointwise_conv(x, self[0], dtype, "relu")
         return super().forward(x)
 
 
@@ -112,15 +111,16 @@ class OneDnnConv3d(nn.Conv3d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         dtype = _onednn_dtype(x, self)
         if self.padding_mode == "zeros" and dtype is not None:
-            if dtype == torch.float32 and self._single_output() \
+            if dtype == torch.float32 and self._same_size_output() \
                     and cpu_kernels.conv3d_single_applicable(x, self.weight):
                 return cpu_kernels.conv3d_single(x, self.weight, self.bias)
             return _pointwise_conv(x, self, dtype, "none")
         return super().forward(x)
 
-    def _single_output(self) -> bool:
-        return (self.out_channels == 1 and self.groups == 1 and self.kernel_size == (3, 3, 3)
-                and self.padding == (1, 1, 1) and self.stride == (1, 1, 1)
+    def _same_size_output(self) -> bool:
+        """Padding 1, stride 1, no dilation or groups: what the weight's shape cannot tell
+        ``conv3d_single_applicable``."""
+        return (self.groups == 1 and self.padding == (1, 1, 1) and self.stride == (1, 1, 1)
                 and self.dilation == (1, 1, 1))
 
 
