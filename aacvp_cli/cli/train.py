@@ -101,6 +101,11 @@ def train_command(
         "--far-planes", help="Let the coarse planes reach this many plane "
         "spacings beyond the far end of each depth range, as `aacvp depth --far-planes` does "
         "at inference (at most 5x it; 0: they end there).")] = TRAIN.far_planes,
+    pose_noise: Annotated[float, typer.Option(
+        "--pose-noise", help="Train with the sources' poses slightly wrong, as SfM and SLAM "
+        "poses are: each sample turns every source camera by a random rotation that moves its "
+        "image by up to this many pixels (root mean square; 0: exact poses).")
+    ] = TRAIN.pose_noise,
     coarse_spacing: Annotated[str, typer.Option(
         "--coarse-spacing", help="Coarse planes uniform in inverse depth or in depth "
         "(recorded in the checkpoint, used again at inference).")
@@ -135,7 +140,7 @@ def train_command(
         max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
         coarse_ce=coarse_ce, min_visible=min_visible, min_visible_from=min_visible_from,
-        far_planes=far_planes, layout=layout,
+        far_planes=far_planes, pose_noise=pose_noise, layout=layout,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
         network=_network(coarse_spacing, level_norms, source_weights),

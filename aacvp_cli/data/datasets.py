@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import torch
 
-from aacvp_cli.geometry.camera import resize_nearest
+from aacvp_cli.geometry.camera import resize_nearest, turn_camera
 from aacvp_cli.geometry.visibility import visible_count
 from aacvp_cli.io.atomic import atomic_open
 from aacvp_cli.scene.ranges import depth_range_from_depths, range_position
@@ -91,6 +91,11 @@ class SampleConfig:
     #: ``min_visible`` only for the pixels at least this far into the depth range (position in
     #: 1/depth: 0 the near end, 1 the far end; 0: every pixel).
     min_visible_from: float = 0.0
+    #: Pose error of the sources, as SfM and SLAM poses have it: each sample draws a size
+    #: uniform in 0 to this many pixels (root mean square shift of the image centre at the
+    #: sample's resolution) and turns every source camera about its centre by a random rotation
+    #: of that size (the images stay the exact ones; 0: exact poses, no random draw).
+    pose_noise: float = 0.0
 
 
 def load_scene_arrays(path: Path) -> dict[str, np.ndarray]:
@@ -157,6 +162,19 @@ def _colour_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(img, 0, 1).astype(np.float32)
 
 
+def noisy_source_poses(poses: np.ndarray, Ks: list[np.ndarray], pixels: float,
+                       rng: np.random.Generator) -> np.ndarray:
+    """``poses`` (V, 4, 4), reference first, with every source turned about its centre by a
+    random rotation whose image-centre shift has a root mean square of ``pixels`` (per axis
+    ``N(0, (pixels / (f * sqrt 2))^2)``, f the source's focal length in the sample's pixels)."""
+    out = np.array(poses, copy=True)
+    for view in range(1, len(out)):
+        focal = 0.5 * float(Ks[view][0, 0] + Ks[view][1, 1])
+        turn = rng.normal(0.0, pixels / (focal * np.sqrt(2.0)), 3)
+        out[view] = turn_camera(out[view], turn)
+    return out
+
+
 def make_sample(
     arrays: dict, cfg: SampleConfig, rng: np.random.Generator, ref: int | None = None
 ) -> dict[str, torch.Tensor]:
@@ -209,10 +227,17 @@ def make_sample(
         if cfg.min_visible_from > 0:
             keep |= range_position(depth, dmin, dmax) < cfg.min_visible_from
         depth = np.where(keep, depth, 0.0).astype(depth.dtype)
+    poses = arrays["cam_from_world"][[ref] + sources]
+    if cfg.pose_noise > 0:
+        # Its own generator, seeded by this sample's draw: ``rng`` draws the same scenes,
+        # views and crops with and without noise, so a run and its control see equal batches.
+        noise_rng = np.random.default_rng([ref, *sources, x0, y0, int(scale * 1e9)])
+        poses = noisy_source_poses(poses, Ks, cfg.pose_noise * float(noise_rng.random()),
+                                   noise_rng)
     return {
         "images": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float(),
         "K": torch.from_numpy(np.stack(Ks)).float(),
-        "cam_from_world": torch.from_numpy(arrays["cam_from_world"][[ref] + sources]).float(),
+        "cam_from_world": torch.from_numpy(np.ascontiguousarray(poses)).float(),
         "depth": torch.from_numpy(np.ascontiguousarray(depth)).float(),
         "depth_min": torch.tensor(dmin, dtype=torch.float32),
         "depth_max": torch.tensor(dmax, dtype=torch.float32),

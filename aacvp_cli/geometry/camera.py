@@ -99,3 +99,20 @@ def unproject(uv: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 def transform(points: np.ndarray, a_from_b: np.ndarray) -> np.ndarray:
     """Apply a (4, 4) rigid transform to (N, 3) points."""
     return points @ a_from_b[:3, :3].T + a_from_b[:3, 3]
+
+
+def turn_camera(cam_from_world: np.ndarray, rotation_vector: np.ndarray) -> np.ndarray:
+    """The pose of the same camera turned about its own centre by ``rotation_vector`` (axis x
+    angle in radians, in the camera's frame): a small one moves every pixel by about
+    ``f * angle``, the error of an imperfect SfM or SLAM rotation.
+
+    cam_from_world: (3, 4) or (4, 4); returns the same shape, the centre unchanged.
+    """
+    import cv2
+
+    turn, _ = cv2.Rodrigues(np.asarray(rotation_vector, dtype=np.float64).reshape(3, 1))
+    out = np.array(cam_from_world, dtype=np.float64, copy=True)
+    # x' = T (R x + t): R' = T R, t' = T t keeps the centre -R^T t where it was.
+    out[:3, :3] = turn @ out[:3, :3]
+    out[:3, 3] = turn @ out[:3, 3]
+    return out

@@ -57,6 +57,7 @@ class TrainConfig:
     min_visible_from: float = 0.0  # ... only from this position in the range (1/depth; 0: all)
     coarse_ce: float = 0.0  # weight of the coarse planes' cross-entropy (losses.py; 0: off)
     far_planes: float = 0.0  # coarse planes this many spacings beyond the range (hypotheses.py)
+    pose_noise: float = 0.0  # sources' pose error, up to this many pixels (data/datasets.py)
     layout: str = "auto"  # memory layout, see LAYOUTS
 
     def __post_init__(self):
@@ -67,6 +68,9 @@ class TrainConfig:
             raise InputError("--min-visible-from must be at least 0 and below 1, not "
                              f"{self.min_visible_from}.")
         check_far_planes(self.far_planes)
+        if not 0.0 <= self.pose_noise <= 20.0:
+            raise InputError("--pose-noise must be between 0 and 20 pixels, not "
+                             f"{self.pose_noise}.")
         if self.loss_units not in LOSS_UNITS:
             raise InputError(f"loss units must be one of {', '.join(LOSS_UNITS)}, "
                              f"not {self.loss_units!r}.")

@@ -236,7 +236,8 @@ class Trainer:
         sample_cfg = SampleConfig(self.cfg.num_views, self.cfg.size,
                                   colour_jitter=not photometric,
                                   min_visible=self.cfg.min_visible,
-                                  min_visible_from=self.cfg.min_visible_from)
+                                  min_visible_from=self.cfg.min_visible_from,
+                                  pose_noise=self.cfg.pose_noise)
         while len(samples) < self.cfg.batch_size:
             try:
                 samples.append(make_sample(self._draw_scene(real), sample_cfg, self.rng))

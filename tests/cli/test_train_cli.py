@@ -23,17 +23,23 @@ def test_recipe_options_reach_the_training_config(tmp_path, monkeypatch):
     monkeypatch.setattr(train_module, "train", fake_train)
     result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
                  "--coarse-ce", "0.5", "--min-visible", "2", "--far-planes", "2",
-                 "--min-visible-from", "0.9", "--device", "cpu", "--source-weights")
+                 "--min-visible-from", "0.9", "--device", "cpu", "--source-weights",
+                 "--pose-noise", "1.5")
     assert result.exit_code == 0, result.output
     cfg = seen["cfg"]
     assert cfg.coarse_ce == 0.5 and cfg.min_visible == 2 and cfg.far_planes == 2.0
-    assert cfg.min_visible_from == 0.9 and cfg.device == "cpu"
+    assert cfg.min_visible_from == 0.9 and cfg.device == "cpu" and cfg.pose_noise == 1.5
     assert cfg.network.source_weights
 
 
 def test_negative_weights_are_refused(tmp_path):
     result = run("train", "--out", tmp_path / "run", "--coarse-ce", "-1")
     assert result.exit_code == 2
+
+
+def test_a_negative_pose_noise_is_one_sentence(tmp_path):
+    assert_input_error(run("train", "--out", tmp_path / "run", "--pose-noise", "-1"),
+                       "--pose-noise")
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

@@ -132,3 +132,37 @@ def test_loss_is_scale_free_and_metrics_are_exact(units):
     metrics = depth_metrics(pred, gt, lo, hi)
     assert metrics["abs_rel"] == pytest.approx(0.02, rel=1e-4)
     assert metrics["within_1pct"] == 0.0
+
+
+def test_pose_noise_turns_only_the_sources(cached):
+    """--pose-noise: the same draw's images, depth and reference pose; each source turned
+    about its centre; the caller's generator ends where it does without noise (a run and its
+    control draw the same batches)."""
+    rng_exact, rng_noisy = np.random.default_rng(5), np.random.default_rng(5)
+    exact = make_sample(cached, SampleConfig(3, (64, 48)), rng_exact)
+    noisy = make_sample(cached, SampleConfig(3, (64, 48), pose_noise=3.0), rng_noisy)
+    assert rng_exact.random() == rng_noisy.random()
+    assert torch.equal(exact["images"], noisy["images"])
+    assert torch.equal(exact["depth"], noisy["depth"])
+    assert torch.equal(exact["cam_from_world"][0], noisy["cam_from_world"][0])
+    for view in (1, 2):
+        a, b = (s["cam_from_world"][view].double().numpy() for s in (exact, noisy))
+        assert not np.allclose(a, b, atol=1e-7)
+        assert np.allclose(-a[:3, :3].T @ a[:3, 3], -b[:3, :3].T @ b[:3, 3], atol=1e-4)
+
+
+def test_noisy_source_poses_shift_the_image_by_the_asked_pixels():
+    """The root mean square image-centre shift over many draws is the asked size."""
+    from aacvp_cli.data.datasets import noisy_source_poses
+
+    rng = np.random.default_rng(6)
+    K = np.array([[200.0, 0, 80], [0, 200, 64], [0, 0, 1]])
+    poses = np.stack([np.eye(4)] * 2)
+    shifts = []
+    for _ in range(4000):
+        turned = noisy_source_poses(poses, [K, K], 1.5, rng)
+        assert np.array_equal(turned[0], poses[0])
+        axis_point = turned[1][:3, :3] @ np.array([0.0, 0.0, 1.0])  # the old axis, turned
+        uv = K @ axis_point
+        shifts.append(np.hypot(uv[0] / uv[2] - 80, uv[1] / uv[2] - 64))
+    assert abs(np.sqrt(np.mean(np.square(shifts))) - 1.5) < 0.05
