@@ -46,6 +46,7 @@ def perturb_scene(src: Path, dst: Path, pixels: float, rng: np.random.Generator)
         frame = rec.frames[image.frame_id]  # trivial rigs: the frame's pose is the camera's
         pose = turn_camera(frame.rig_from_world.matrix(), turn)
         frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(pose[:, :3]), pose[:, 3])
+    rec.update_point_3d_errors()  # so that the model's errors are those of the new poses
     out = dst / "sparse" / "0"
     out.mkdir(parents=True, exist_ok=True)
     rec.write(str(out))

@@ -30,6 +30,7 @@ def centres(rec: pycolmap.Reconstruction, ids: list[int]) -> np.ndarray:
 def refine(src: Path, dst: Path) -> None:
     rec = pycolmap.Reconstruction(str(src / "sparse" / "0"))
     ids = sorted(rec.images)
+    rec.update_point_3d_errors()  # the stored errors may be stale (edited poses)
     before, error_before = centres(rec, ids), rec.compute_mean_reprojection_error()
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = False
