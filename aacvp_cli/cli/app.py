@@ -27,6 +27,7 @@ COMMAND_MODULES = [
     "aacvp_cli.cli.train",
     "aacvp_cli.cli.adapt",
     "aacvp_cli.cli.views",
+    "aacvp_cli.cli.refine",
     "aacvp_cli.cli.export",
     "aacvp_cli.cli.eval",
 ]
