@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from aacvp_cli.geometry.camera import turn_camera  # noqa: E402
+from aacvp_cli.geometry.camera import random_turn, turn_camera  # noqa: E402
 
 
 def perturb_scene(src: Path, dst: Path, pixels: float, rng: np.random.Generator) -> float:
@@ -40,8 +40,7 @@ def perturb_scene(src: Path, dst: Path, pixels: float, rng: np.random.Generator)
     shifts = []
     for image in rec.images.values():
         focal = float(np.mean(rec.cameras[image.camera_id].calibration_matrix()[[0, 1], [0, 1]]))
-        sigma = pixels / (focal * np.sqrt(2.0))  # per axis: the 2D centre shift's RMS is `pixels`
-        turn = rng.normal(0.0, sigma, 3)
+        turn = random_turn(pixels, focal, rng)
         shifts.append(focal * np.hypot(turn[0], turn[1]))
         frame = rec.frames[image.frame_id]  # trivial rigs: the frame's pose is the camera's
         pose = turn_camera(frame.rig_from_world.matrix(), turn)

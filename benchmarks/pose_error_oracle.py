@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from aacvp_cli.evaluation.maps import read_depth  # noqa: E402
 from aacvp_cli.geometry.camera import transform, unproject, world_to_pixels  # noqa: E402
 from aacvp_cli.geometry.visibility import seen_by  # noqa: E402
+from benchmarks.error_breakdown import _camera  # noqa: E402
 
 OFFSETS = np.linspace(-0.3, 0.3, 3001)
 
@@ -36,12 +37,7 @@ OFFSETS = np.linspace(-0.3, 0.3, 3001)
 def _cameras(scene: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per image name: K (3, 3) and cam_from_world (4, 4) of the scene's sparse model."""
     rec = pycolmap.Reconstruction(str(scene / "sparse" / "0"))
-    out = {}
-    for image in rec.images.values():
-        pose = np.eye(4)
-        pose[:3] = image.cam_from_world().matrix()
-        out[image.name] = (rec.cameras[image.camera_id].calibration_matrix(), pose)
-    return out
+    return {image.name: _camera(image, rec) for image in rec.images.values()}
 
 
 def oracle_depths(uv: np.ndarray, z: np.ndarray, ref: tuple, sources_true: list[tuple],

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import torch
 
-from aacvp_cli.geometry.camera import resize_nearest, turn_camera
+from aacvp_cli.geometry.camera import random_turn, resize_nearest, turn_camera
 from aacvp_cli.geometry.visibility import visible_count
 from aacvp_cli.io.atomic import atomic_open
 from aacvp_cli.scene.ranges import depth_range_from_depths, range_position
@@ -165,13 +165,12 @@ def _colour_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def noisy_source_poses(poses: np.ndarray, Ks: list[np.ndarray], pixels: float,
                        rng: np.random.Generator) -> np.ndarray:
     """``poses`` (V, 4, 4), reference first, with every source turned about its centre by a
-    random rotation whose image-centre shift has a root mean square of ``pixels`` (per axis
-    ``N(0, (pixels / (f * sqrt 2))^2)``, f the source's focal length in the sample's pixels)."""
+    random rotation whose image-centre shift has a root mean square of ``pixels`` at the
+    source's focal length in the sample's pixels (``geometry.camera.random_turn``)."""
     out = np.array(poses, copy=True)
     for view in range(1, len(out)):
         focal = 0.5 * float(Ks[view][0, 0] + Ks[view][1, 1])
-        turn = rng.normal(0.0, pixels / (focal * np.sqrt(2.0)), 3)
-        out[view] = turn_camera(out[view], turn)
+        out[view] = turn_camera(out[view], random_turn(pixels, focal, rng))
     return out
 
 
@@ -237,7 +236,7 @@ def make_sample(
     return {
         "images": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float(),
         "K": torch.from_numpy(np.stack(Ks)).float(),
-        "cam_from_world": torch.from_numpy(np.ascontiguousarray(poses)).float(),
+        "cam_from_world": torch.from_numpy(poses).float(),
         "depth": torch.from_numpy(np.ascontiguousarray(depth)).float(),
         "depth_min": torch.tensor(dmin, dtype=torch.float32),
         "depth_max": torch.tensor(dmax, dtype=torch.float32),

@@ -116,3 +116,10 @@ def turn_camera(cam_from_world: np.ndarray, rotation_vector: np.ndarray) -> np.n
     out[:3, :3] = turn @ out[:3, :3]
     out[:3, 3] = turn @ out[:3, 3]
     return out
+
+
+def random_turn(pixels: float, focal: float, rng: np.random.Generator) -> np.ndarray:
+    """(3,) random rotation vector for ``turn_camera`` whose image-centre shift has a root mean
+    square of ``pixels`` at focal length ``focal`` (pixels): each axis ``N(0, s^2)``,
+    ``s = pixels / (focal * sqrt 2)``, as the shift is ``focal`` times the x and y parts."""
+    return rng.normal(0.0, pixels / (focal * np.sqrt(2.0)), 3)
