@@ -200,7 +200,8 @@ def views(project: Path, images: Path | None = None, out: Path | None = None,
     return result
 
 
-def _header(config: InferenceConfig, weights: Path, model, device, levels: int) -> dict:
+def _header(config: InferenceConfig, weights: Path, model, device, levels: int,
+            poses=None) -> dict:
     from aacvp_cli.inference.engine import memory_budget_gb, precision_name
     from aacvp_cli.inference.outputs import config_hash, versions
     from aacvp_cli.network.checkpoint import file_sha256
@@ -212,9 +213,17 @@ def _header(config: InferenceConfig, weights: Path, model, device, levels: int) 
     shaping = {"weights_sha256": sha, "max_size": resolved.max_size, "levels": levels,
                "num_src": resolved.num_src, "precision": resolved.precision,
                "depth_range": resolved.depth_range, "depth": resolved.depth.to_dict()}
-    return {"config": resolved.to_dict(), "config_hash": config_hash(shaping),
-            "weights": str(weights), "weights_sha256": sha, "versions": versions(),
-            "threads": _threads(), "started": datetime.now(timezone.utc).isoformat()}
+    header = {"config": resolved.to_dict(), "weights": str(weights), "weights_sha256": sha,
+              "versions": versions(), "threads": _threads(),
+              "started": datetime.now(timezone.utc).isoformat()}
+    if poses is not None:
+        header["poses"] = poses.to_dict()
+        if poses.refined:  # maps of other poses are not this run's (the project's own: no key)
+            from aacvp_cli.scene.undistort import model_sha256
+
+            shaping["poses"] = model_sha256(poses.model_dir)
+    header["config_hash"] = config_hash(shaping)
+    return header
 
 
 def _threads() -> int:
@@ -223,7 +232,7 @@ def _threads() -> int:
     return torch.get_num_threads()
 
 
-def _prepare(scene: Scene, out_dir: Path, refs, config: InferenceConfig, weights):
+def _prepare(scene: Scene, out_dir: Path, refs, config: InferenceConfig, weights, poses=None):
     """Check the run, plan it, write ``views.json``, load the network and start ``run.json``.
 
     Returns ``(RunContext, DepthPlan, {view index: reason} of unreadable images)``.
@@ -248,7 +257,7 @@ def _prepare(scene: Scene, out_dir: Path, refs, config: InferenceConfig, weights
     plan = plan_depth(scene, refs, config.num_src, config.max_size, config.depth_range)
     merge_views_json(layout.views_json, scene, plan.entries, config.num_src)
     model = load_inference_model(weights, device, config.precision)
-    header = _header(config, weights, model, device, levels)
+    header = _header(config, weights, model, device, levels, poses)
     record = RunRecord(layout.run_json)
     record.start(header)
     ctx = RunContext(scene, layout, model, device, config, levels, header["config_hash"], record)
@@ -264,6 +273,7 @@ def depth_maps(
     overwrite: bool = False,
     on_progress: Callable[[ProgressEvent], None] | None = None,
     cluster=None,
+    poses=None,
 ) -> RunSummary:
     """Depth maps of ``refs`` (indices into ``scene.views``; None: every image) into ``out_dir``.
 
@@ -272,11 +282,14 @@ def depth_maps(
     raise ``InputError``. Load ``scene`` with ``check_images=False`` so that one unreadable
     image fails alone (image files are checked here). ``cluster``: a
     :class:`aacvp_cli.distributed.ray_depth.RayOptions` runs the references on Ray workers.
+    ``poses``: the ``scene.refine.PoseChoice`` the scene was loaded with (run.json records it;
+    refined poses change the configuration hash).
     """
     from aacvp_cli.inference.engine import peak_device_mb, peak_rss_mb, precision_name
     from aacvp_cli.inference.runner import DepthRunner
 
-    ctx, plan, bad_images = _prepare(scene, out_dir, refs, config or InferenceConfig(), weights)
+    ctx, plan, bad_images = _prepare(scene, out_dir, refs, config or InferenceConfig(), weights,
+                                     poses)
     if not overwrite:
         _adopt_checked_maps(ctx, plan)
     summary = RunSummary(out_dir=ctx.layout.root, device=str(ctx.device),
@@ -338,11 +351,13 @@ def _summary_dict(summary: RunSummary, seconds: float) -> dict[str, Any]:
 @dataclass
 class DepthResult:
     """What :func:`depth` did: the loaded scene, the indices into ``scene.views`` of the
-    references asked for (None: every image) and the run's summary."""
+    references asked for (None: every image), the run's summary and the poses it used
+    (``scene.refine.PoseChoice``)."""
 
     scene: Scene
     refs: list[int] | None
     summary: RunSummary
+    poses: Any = None
 
     @property
     def names(self) -> list[str] | None:
@@ -361,18 +376,26 @@ def depth(
     progress: StageProgress | None = None,
     cluster=None,
     model: int | None = None,
+    refine_poses: str | None = None,
 ) -> DepthResult:
     """Depth maps of ``refs`` (ids or names; None: every image) of ``project`` into ``out``
-    (default ``PROJECT/aacvp``): checks the weights, loads the project (an unreadable image
-    fails alone), resolves ``refs`` and runs :func:`depth_maps` inside ``progress("depth")``."""
+    (default ``PROJECT/aacvp``): checks the weights, chooses the poses (``refine_poses``:
+    ``auto``/``on``/``off``, see ``scene.refine.choose_poses``; None: those the run folder
+    already uses), loads the project (an unreadable image fails alone), resolves ``refs`` and
+    runs :func:`depth_maps` inside ``progress("depth")``."""
+    from aacvp_cli.scene.colmap import load_scene
+    from aacvp_cli.scene.refine import posed_project
+
     resolve_weights(weights)
     project = select_model(project, model)
-    scene, out_dir = open_project(project, images, out)
+    out_dir = output_dir(project, images, out)
+    posed, posed_images, poses = posed_project(project, images, out_dir, refine_poses)
+    scene = load_scene(posed, images=posed_images, out_dir=out_dir, check_images=False)
     indices = resolve_refs(scene, refs)
     with _stage(progress, "depth") as on_progress:
         summary = depth_maps(scene, out_dir, indices, config, weights, overwrite, on_progress,
-                             cluster)
-    return DepthResult(scene, indices, summary)
+                             cluster, poses)
+    return DepthResult(scene, indices, summary, poses)
 
 
 def adapt(project: Path, out: Path | None = None, images: Path | None = None,
@@ -384,12 +407,14 @@ def adapt(project: Path, out: Path | None = None, images: Path | None = None,
     ``training.adapt.AdaptResult`` (``.kept``: ``.path`` holds the adapted weights).
 
     ``config`` is an ``AdaptConfig`` (its ``device`` may be ``auto``); ``threads``: torch CPU
-    threads (None or 0: leave torch's default). The input errors (project, device, weights,
+    threads (None or 0: leave torch's default). The poses are those the run folder uses
+    (``scene.refine.recorded_poses``). The input errors (project, device, weights,
     too few sparse points) are raised before ``progress("adapt")`` is entered.
     """
     import torch
 
     from aacvp_cli.inference.engine import resolve_device
+    from aacvp_cli.scene.refine import posed_project
     from aacvp_cli.training.adapt import adapt as fine_tune
     from aacvp_cli.training.adapt import prepare_project
     from aacvp_cli.training.config import AdaptConfig
@@ -398,6 +423,7 @@ def adapt(project: Path, out: Path | None = None, images: Path | None = None,
         torch.set_num_threads(threads)
     project = select_model(project, model)
     out_dir = output_dir(project, images, out)
+    project, images, poses = posed_project(project, images, out_dir)
     config = config or AdaptConfig()
     config = dataclasses.replace(config, device=str(resolve_device(config.device)))
     resolve_weights(weights)
@@ -408,12 +434,12 @@ def adapt(project: Path, out: Path | None = None, images: Path | None = None,
         if result.kept and config.depth_check:
             if on_step is not None:
                 on_step({"status": "checking at the depth stage's resolution"})
-            _check_adapted(prepared.scene, out_dir, result, config, weights, threads)
+            _check_adapted(prepared.scene, out_dir, result, config, weights, threads, poses)
     return result
 
 
 def _check_adapted(scene: Scene, out_dir: Path, result, config, weights: Path | None,
-                   threads: int | None) -> None:
+                   threads: int | None, poses=None) -> None:
     """Score the validation references' held-out points on depth maps at the depth stage's
     own resolution (default ``InferenceConfig``), with the original and with the adapted
     weights (``OUT/adapt_check/{before,after}``); when the adapted ones do not score higher,
@@ -431,7 +457,7 @@ def _check_adapted(scene: Scene, out_dir: Path, result, config, weights: Path | 
     scores = {}
     for tag, weights_file in (("before", weights), ("after", Path(result.path))):
         run = OutputLayout(out_dir).adapt_check(tag)
-        depth_maps(scene, run, refs, depth_config, weights_file)
+        depth_maps(scene, run, refs, depth_config, weights_file, poses=poses)
         report = check_scene(scene, run, points=points, views=refs, skip_missing=True)
         scores[tag] = report.overall.shares()[0]
     result.depth_check = {**scores, "references": len(refs),
@@ -495,6 +521,7 @@ def fuse(project: Path, run: Path | None = None, config=None, *, images: Path | 
     from aacvp_cli.fusion.fuse import cloud_target
     from aacvp_cli.inference.engine import set_threads
     from aacvp_cli.io.atomic import ensure_writable_dir
+    from aacvp_cli.scene.refine import posed_project
 
     project = select_model(project, model)
     run_dir = run_folder(project, images, run)
@@ -504,6 +531,7 @@ def fuse(project: Path, run: Path | None = None, config=None, *, images: Path | 
                          "reconstruct` first, or pass --run DIR with the folder that holds it.")
     ensure_writable_dir(run_dir)
     target = cloud_target(cloud if cloud is not None else layout.cloud)
+    project, images, _ = posed_project(project, images, run_dir)
     set_threads(threads)
     with _stage(progress, "fusion") as on_progress:
         return fuse_maps(project, run_dir, config, images=images, device=fusion_device(device),
@@ -513,11 +541,13 @@ def fuse(project: Path, run: Path | None = None, config=None, *, images: Path | 
 @dataclass
 class ReconstructResult:
     """The depth run's summary, the fusion result (None with ``fuse_cloud=False`` or when no
-    depth map is there) and the adaptation's result (None without ``adapt_config``)."""
+    depth map is there), the adaptation's result (None without ``adapt_config``) and the
+    poses used (``scene.refine.PoseChoice``)."""
 
     depth: RunSummary
     fusion: Any = None
     adapted: Any = None
+    poses: Any = None
 
     @property
     def cloud(self) -> Path | None:
@@ -539,8 +569,13 @@ def reconstruct(
     progress: StageProgress | None = None,
     on_stage: Callable[[str, Any], None] | None = None,
     model: int | None = None,
+    refine_poses: str = "auto",
 ) -> ReconstructResult:
     """Depth maps of every image (or of ``refs``: ids or names) of ``project``, then fusion.
+
+    ``refine_poses`` (``auto``, ``on``, ``off``): bundle-adjust the poses into the run folder
+    first, in ``auto`` when they reproject the sparse points at ``scene.refine.REFINE_FROM``
+    px or more; adapt, depth and fusion then use the refined model.
 
     ``adapt_config`` (an ``AdaptConfig``): first :func:`adapt` the network on the project
     (with ``config``'s threads); its weights replace ``weights`` when they were kept.
@@ -549,9 +584,14 @@ def reconstruct(
     stage; ``on_stage(stage, result)`` is called as each one ends, with the ``AdaptResult``,
     the depth ``RunSummary`` or the ``FusionResult``.
     """
+    from aacvp_cli.scene.refine import posed_project
+
     config = config or InferenceConfig()
     project = select_model(project, model)
     done = on_stage or (lambda stage, result: None)
+    out = output_dir(project, images, out)
+    posed, posed_images, poses = posed_project(project, images, out, refine_poses)
+    done("poses", poses)
     adapted = None
     if adapt_config is not None:
         adapted = adapt(project, out, images, weights, adapt_config, config.threads,
@@ -562,10 +602,10 @@ def reconstruct(
     run = depth(project, images, out, refs, config, weights, overwrite, progress, cluster)
     summary = run.summary
     done("depth", summary)
-    result = ReconstructResult(summary, adapted=adapted)
+    result = ReconstructResult(summary, adapted=adapted, poses=poses)
     if fuse_cloud and (summary.done or summary.skipped):
         with _stage(progress, "fusion") as on_progress:
-            result.fusion = fuse_maps(project, summary.out_dir, fusion_config, images=images,
+            result.fusion = fuse_maps(posed, summary.out_dir, fusion_config, images=posed_images,
                                       refs=run.names, device=fusion_device(summary.device),
                                       scene=run.scene, on_progress=on_progress,
                                       cluster=cluster)
@@ -656,6 +696,7 @@ def export_colmap(project: Path, out: Path, config: ColmapExportConfig | None = 
     from aacvp_cli.fusion.colmap_export import export_colmap_workspace
     from aacvp_cli.io.atomic import ensure_writable_dir
     from aacvp_cli.scene.colmap import load_scene
+    from aacvp_cli.scene.refine import posed_project
 
     config = config or ColmapExportConfig()
     project = select_model(project, model)
@@ -664,6 +705,7 @@ def export_colmap(project: Path, out: Path, config: ColmapExportConfig | None = 
     if mask_dir is not None and not mask_dir.is_dir():
         raise InputError(f"The mask folder {mask_dir} given with --mask-dir does not exist.")
     out_dir = ensure_writable_dir(out, "--out")
+    project, images, _ = posed_project(project, images, run_dir)
     scene = load_scene(project, images=images, out_dir=run_dir)
     written: list[str] = []
     with _stage(progress, None) as on_image:

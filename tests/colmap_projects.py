@@ -104,3 +104,24 @@ def look_at(center: np.ndarray, target: np.ndarray, up=(0.0, -1.0, 0.0)) -> np.n
     out[:3, :3] = rot
     out[:3, 3] = -rot @ np.asarray(center, float)
     return out
+
+
+def turned_project(root: Path, source: Path, pixels: float = 2.0, seed: int = 0) -> Path:
+    """A copy of the project ``source`` (``sparse/0`` and ``images/``, linked) at ``root`` with
+    every camera turned about its centre by about ``pixels`` px (its points kept), as poses
+    from a tracker are."""
+    from aacvp_cli.geometry.camera import turn_camera
+
+    rec = pycolmap.Reconstruction(str(source / "sparse" / "0"))
+    rng = np.random.default_rng(seed)
+    for image in rec.images.values():
+        focal = rec.cameras[image.camera_id].calibration_matrix()[0, 0]
+        frame = rec.frames[image.frame_id]
+        pose = turn_camera(frame.rig_from_world.matrix(), rng.normal(0, pixels / focal, 3))
+        frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(pose[:, :3]), pose[:, 3])
+    (root / "sparse" / "0").mkdir(parents=True, exist_ok=True)
+    rec.write(str(root / "sparse" / "0"))
+    if not (root / "images").exists():
+        (root / "images").symlink_to(source / "images", target_is_directory=True)
+    return root
+

@@ -1,5 +1,5 @@
-"""``pipeline.reconstruct``: its stages in order, each inside ``progress(stage)`` and reported to
-``on_stage``, and ``adapt_config``'s weights used when kept.
+"""``pipeline.reconstruct``: its stages in order (the poses chosen first), each inside
+``progress(stage)`` and reported to ``on_stage``, and ``adapt_config``'s weights used when kept.
 
 A copy of ``sample_data/synthetic_room`` (the ``project`` fixture) at 96 pixels, with the
 shipped weights (random ones fuse no pixel).
@@ -42,9 +42,10 @@ def test_depth_then_fusion_each_inside_its_progress(project, tmp_path):
                                   config=CONFIG, progress=seen.progress,
                                   on_stage=seen.on_stage)
     assert [entry[:2] for entry in seen.log] == [
-        ("enter", "depth"), ("exit", "depth"), ("done", "depth"),
+        ("done", "poses"), ("enter", "depth"), ("exit", "depth"), ("done", "depth"),
         ("enter", "fusion"), ("exit", "fusion"), ("done", "fusion")]
-    assert seen.log[2][2] is result.depth and seen.log[5][2] is result.fusion
+    assert seen.log[0][2] is result.poses and not result.poses.refined  # 0.57 px: kept
+    assert seen.log[3][2] is result.depth and seen.log[6][2] is result.fusion
     events = [args[0] for args in seen.calls["depth"]]
     assert all(isinstance(event, ProgressEvent) for event in events)
     assert [event.kind for event in events] == ["start", "done", "done", "done"]
@@ -76,7 +77,8 @@ def test_adapt_runs_first_and_its_kept_weights_are_used(project, tmp_path, monke
                                   adapt_config="ADAPT", progress=seen.progress,
                                   on_stage=seen.on_stage)
     assert [entry[:2] for entry in seen.log] == [
-        ("done", "adapt"), ("enter", "depth"), ("exit", "depth"), ("done", "depth")]
+        ("done", "poses"), ("done", "adapt"), ("enter", "depth"), ("exit", "depth"),
+        ("done", "depth")]
     assert used["adapt"] == (Path("given.pt"), "ADAPT", 1)
     assert used["depth"] == Path(kept.path) and result.adapted is kept
     assert result.fusion is None and result.depth.done == ["0000.jpg"]

@@ -36,6 +36,7 @@ from aacvp_cli.cli.options import (
     RayAddressOpt,
     RayOpt,
     RefineOpt,
+    RefinePosesOpt,
     ThreadsOpt,
     TileOpt,
     WeightsOpt,
@@ -153,7 +154,8 @@ def depth_command(
     """Depth map of one reference image (--ref: id or name) with its sources and range.
 
     Writes depth/, confidence/ and preview/ files of the image, its views.json entry and run.json
-    under --run (default PROJECT/aacvp).
+    under --run (default PROJECT/aacvp), with the poses the run folder uses (its refined ones
+    when `aacvp reconstruct` refined them).
     """
     refs = split_refs(ref)
     if not refs:
@@ -166,9 +168,10 @@ def depth_command(
                           threads=threads, depth_range=depth_range, planes=planes,
                           refine=refine, pixel_interval=pixel_interval,
                           coarse_window=coarse_window, far_planes=far_planes)
-    summary = depth(project, images, out, refs, config, weights, overwrite,
-                    progress=StageBars(echo_failures=len(refs) > 1, transient=True),
-                    model=model).summary
+    result = depth(project, images, out, refs, config, weights, overwrite,
+                   progress=StageBars(echo_failures=len(refs) > 1, transient=True), model=model)
+    summary = result.summary
+    show_stage("poses", result.poses)  # refined: the run folder's choice (reconstruct)
     if len(refs) == 1 and summary.failed and summary.input_failures:
         raise InputError(next(iter(summary.failed.values())))
     print_summary(summary)
@@ -200,6 +203,7 @@ def reconstruct_command(
     device: DeviceOpt = "auto",
     threads: ThreadsOpt = None,
     overwrite: OverwriteOpt = False,
+    refine_poses: RefinePosesOpt = "auto",
     no_fuse: Annotated[bool, typer.Option("--no-fuse", help="Stop after the depth maps.")] = False,
     adapt: Annotated[float | None, typer.Option(
         "--adapt", min=0.01, help="First fine-tune the network on this project for this many "
@@ -227,6 +231,6 @@ def reconstruct_command(
                          adapt_config=None if adapt is None else AdaptConfig(minutes=adapt,
                                                                              device=device),
                          progress=StageBars(adapt_minutes=adapt), on_stage=show_stage,
-                         model=model)
+                         model=model, refine_poses=refine_poses)
     if result.depth.failed:
         raise typer.Exit(EXIT_FAILURE)

@@ -150,7 +150,7 @@ def eval_sparse(
         f"median image within 1%: {fmt(report.median_within_1pct, percent=True)}; flagged "
         f"images are more than {flag_drop:.0%} below it or have no depth map."
         + (f" {len(report.skipped)} images without a depth map left out." if report.skipped
-           else ""), highlight=False)
+           else "") + f" Points and cameras: {report.model}.", highlight=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -97,6 +97,11 @@ PrecisionOpt = Annotated[
     typer.Option("--precision", help="auto, bf16 or fp32 (auto: bf16 where the device runs it "
                  "natively)."),
 ]
+RefinePosesOpt = Annotated[str, typer.Option(
+    "--refine-poses", help="Bundle-adjust the poses (intrinsics fixed, units kept) into the "
+    "run folder before the depth stage: auto (when they reproject the sparse points at 1 px "
+    "or more, as SLAM and tracker poses do), on, off. depth, fuse, adapt and eval sparse on "
+    "the run folder then use the same poses.")]
 OverwriteOpt = Annotated[
     bool, typer.Option("--overwrite", help="Recompute outputs that already exist and match.")
 ]

@@ -84,7 +84,15 @@ class StageBars:
 
 def show_stage(stage: str, result) -> None:
     """``on_stage`` of the pipeline steps: each stage's summary as it ends."""
-    {"adapt": print_adapt, "depth": print_summary, "fusion": print_cloud}[stage](result)
+    {"poses": print_poses, "adapt": print_adapt, "depth": print_summary,
+     "fusion": print_cloud}[stage](result)
+
+
+def print_poses(choice) -> None:
+    """One line when the run uses refined poses, saying why (``scene.refine.PoseChoice``;
+    the project's own poses are only recorded, in run.json)."""
+    if choice.refined:
+        console.print(f"[bold]refined poses[/bold] {escape(choice.reason)}", highlight=False)
 
 
 def print_summary(summary) -> None:

@@ -72,9 +72,10 @@ class SparseReport:
     median_within_1pct: float
     flag_drop: float = FLAG_DROP
     skipped: list[str] = field(default_factory=list)
+    model: str | None = None  # the model whose points were the reference (refined or own)
 
     def to_dict(self) -> dict:
-        return {"levels": list(LEVELS), "flag_drop": self.flag_drop,
+        return {"levels": list(LEVELS), "flag_drop": self.flag_drop, "model": self.model,
                 "median_image_within_1pct": self.median_within_1pct,
                 "images": [i.to_dict() for i in self.images],
                 "overall": self.overall.to_dict(),
@@ -182,10 +183,12 @@ def sparse_check(project: Path, run: Path | None = None, images: Path | None = N
 
     ``skip_missing``: leave images without a depth map out (a run over a subset of images)
     instead of counting their observations as misses. ``model``: the model ``sparse/<model>``
-    (default: see ``scene.colmap.choose_model``).
+    (default: see ``scene.colmap.choose_model``). When the run's depth maps were made with
+    refined poses (``scene.refine``), the refined model's cameras and points are the reference.
     """
     from aacvp_cli.io.layout import default_output_dir
     from aacvp_cli.scene.colmap import choose_model, load_scene, resolve_project
+    from aacvp_cli.scene.refine import posed_project
 
     project = choose_model(Path(project), model)
     run = (Path(run) if run is not None
@@ -193,14 +196,17 @@ def sparse_check(project: Path, run: Path | None = None, images: Path | None = N
     if not run.is_dir():
         raise InputError(f"No run folder at {run}; run `aacvp reconstruct` first or pass RUN.")
     maps = collect_maps(run)
-    scene = load_scene(project, images=images, out_dir=run, check_images=False)
+    posed, images, poses = posed_project(project, images, run)
+    scene = load_scene(posed, images=images, out_dir=run, check_images=False)
     if len(scene.points) == 0:
         raise InputError(f"The model of {project} has no sparse points to check against.")
     if not any(view.name in maps for view in scene.views):
         raise InputError(f"None of the {len(maps)} depth maps in {run} belongs to a registered "
                          f"image of {project} (e.g. '{next(iter(maps))}').")
-    return check_scene(scene, run, maps, flag_drop=flag_drop, skip_missing=skip_missing,
-                       on_image=on_image)
+    report = check_scene(scene, run, maps, flag_drop=flag_drop, skip_missing=skip_missing,
+                         on_image=on_image)
+    report.model = str(poses.model_dir)
+    return report
 
 
 def check_scene(scene, run: Path, maps: dict[str, Path] | None = None,

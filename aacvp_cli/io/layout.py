@@ -33,6 +33,12 @@ class OutputLayout:
         return self.root / "undistorted"
 
     @property
+    def refined_dir(self) -> Path:
+        """The bundle-adjusted model the run may use (``sparse/0``, its record ``refine.json``;
+        ``scene/refine.py``), the layout ``aacvp refine-poses`` writes as well."""
+        return self.root / "refined"
+
+    @property
     def depth_dir(self) -> Path:
         return self.root / "depth"
 

@@ -14,6 +14,7 @@ Convention: COLMAP pixels (origin at the image corner, pixel centres at ``u + 0.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -311,3 +312,16 @@ def load_scene(
     log.debug("loaded %d views and %d points from %s", len(views), len(points), model_dir)
     return Scene(views=views, points=points, point_ids=point_ids, tracks=tracks,
                  image_dir=image_dir.resolve(), model_dir=model_dir.resolve())
+
+
+@contextlib.contextmanager
+def quiet_pycolmap():
+    """Silence pycolmap's per-image info logging while it works."""
+    import pycolmap
+
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = max(level, 1)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = level

@@ -8,7 +8,6 @@ half-made that a later run would trust.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
@@ -18,14 +17,15 @@ from pathlib import Path
 from aacvp_cli.errors import AacvpError, InputError
 from aacvp_cli.io.atomic import atomic_write_text
 from aacvp_cli.io.layout import OutputLayout
+from aacvp_cli.scene.colmap import quiet_pycolmap
 
 log = logging.getLogger(__name__)
 
 SOURCE_FILE = "aacvp_source.json"
 
 
-def model_fingerprint(model_dir: Path, image_dir: Path) -> dict:
-    """sha256 of the model files plus the resolved image folder: what the undistortion used."""
+def model_sha256(model_dir: Path) -> str:
+    """sha256 of a model folder's files (``.bin`` and ``.txt``, names included)."""
     digest = hashlib.sha256()
     for path in sorted(Path(model_dir).iterdir()):
         if path.is_file() and path.suffix in (".bin", ".txt"):
@@ -33,7 +33,12 @@ def model_fingerprint(model_dir: Path, image_dir: Path) -> dict:
             with open(path, "rb") as handle:
                 for block in iter(lambda h=handle: h.read(1 << 20), b""):
                     digest.update(block)
-    return {"model_sha256": digest.hexdigest(), "image_dir": str(Path(image_dir).resolve())}
+    return digest.hexdigest()
+
+
+def model_fingerprint(model_dir: Path, image_dir: Path) -> dict:
+    """sha256 of the model files plus the resolved image folder: what the undistortion used."""
+    return {"model_sha256": model_sha256(model_dir), "image_dir": str(Path(image_dir).resolve())}
 
 
 def _reusable(target: Path, fingerprint: dict) -> bool:
@@ -44,23 +49,10 @@ def _reusable(target: Path, fingerprint: dict) -> bool:
     return stored == fingerprint and (target / "sparse").is_dir() and (target / "images").is_dir()
 
 
-@contextlib.contextmanager
-def _quiet_pycolmap():
-    """Silence pycolmap's per-image info logging while it works."""
-    import pycolmap
-
-    level = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = max(level, 1)
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = level
-
-
 def _run_undistorter(model_dir: Path, image_dir: Path, tmp: Path) -> None:
     import pycolmap
 
-    with _quiet_pycolmap():
+    with quiet_pycolmap():
         try:
             pycolmap.undistort_images(str(tmp), str(model_dir), str(image_dir),
                                       output_type="COLMAP")

@@ -6,8 +6,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from aacvp_cli.geometry.camera import turn_camera
 from tests.cli.helpers import assert_input_error, run
+from tests.colmap_projects import turned_project
 
 SAMPLE = Path(__file__).resolve().parents[2] / "sample_data" / "synthetic_room"
 
@@ -20,18 +20,7 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
 @pytest.fixture
 def perturbed(tmp_path):
     """The sample project with every camera turned by about 2 px (its points kept)."""
-    rec = pycolmap.Reconstruction(str(SAMPLE / "sparse" / "0"))
-    rng = np.random.default_rng(0)
-    for image in rec.images.values():
-        focal = rec.cameras[image.camera_id].calibration_matrix()[0, 0]
-        frame = rec.frames[image.frame_id]
-        pose = turn_camera(frame.rig_from_world.matrix(), rng.normal(0, 2.0 / focal, 3))
-        frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(pose[:, :3]), pose[:, 3])
-    project = tmp_path / "project"
-    (project / "sparse" / "0").mkdir(parents=True)
-    rec.write(str(project / "sparse" / "0"))
-    (project / "images").symlink_to(SAMPLE / "images", target_is_directory=True)
-    return project
+    return turned_project(tmp_path / "project", SAMPLE, pixels=2.0)
 
 
 def test_refined_poses_are_near_the_exact_ones_in_the_same_units(perturbed, tmp_path):

@@ -1,0 +1,102 @@
+"""Which poses a run uses (``scene.refine.choose_poses`` / ``recorded_poses``): refined into
+the run folder when they reproject poorly, reused, followed by later steps, never silently
+taken from another model."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import pycolmap
+import pytest
+
+from aacvp_cli.errors import InputError
+from aacvp_cli.scene.refine import (
+    REFINE_FROM,
+    choose_poses,
+    posed_project,
+    recorded_poses,
+    refined_dir,
+    reprojection_error,
+)
+from tests.colmap_projects import turned_project
+
+SAMPLE = Path(__file__).resolve().parents[2] / "sample_data" / "synthetic_room"
+
+
+@pytest.fixture
+def turned(tmp_path) -> Path:
+    """The sample project with every camera turned by about 2 px."""
+    return turned_project(tmp_path / "project", SAMPLE, pixels=2.0)
+
+
+def _paths(project: Path) -> tuple[Path, Path]:
+    return project / "sparse" / "0", project / "images"
+
+
+def test_auto_refines_poses_that_reproject_poorly_and_reuses_the_result(turned, tmp_path):
+    model, images = _paths(turned)
+    run = tmp_path / "run"
+    assert reprojection_error(model) >= REFINE_FROM
+    choice = choose_poses(model, images, run, "auto")
+    assert choice.refined and choice.model_dir == refined_dir(run) / "sparse" / "0"
+    assert choice.report.error_after < 0.5 * choice.report.error_before
+    assert reprojection_error(choice.model_dir) == pytest.approx(choice.report.error_after)
+    record = json.loads((refined_dir(run) / "refine.json").read_text())
+    assert record["in_use"] is True
+    written = (choice.model_dir / "images.bin").stat().st_mtime_ns
+    again = choose_poses(model, images, run, "auto")
+    assert again.report == choice.report
+    assert (choice.model_dir / "images.bin").stat().st_mtime_ns == written  # not redone
+
+
+def test_auto_keeps_poses_that_reproject_well(tmp_path):
+    model, images = _paths(SAMPLE)
+    run = tmp_path / "run"
+    assert reprojection_error(model) < REFINE_FROM
+    choice = choose_poses(model, images, run, "auto")
+    assert not choice.refined and choice.model_dir == model and choice.report is None
+    assert not refined_dir(run).exists()
+    assert "below" in choice.reason
+
+
+def test_on_refines_anyway_and_off_hands_the_run_back_to_the_project(tmp_path):
+    model, images = _paths(SAMPLE)
+    run = tmp_path / "run"
+    assert choose_poses(model, images, run, "on").refined
+    assert recorded_poses(model, images, run).refined
+    off = choose_poses(model, images, run, "off")
+    assert not off.refined and off.model_dir == model
+    assert not recorded_poses(model, images, run).refined
+    assert json.loads((refined_dir(run) / "refine.json").read_text())["in_use"] is False
+    assert choose_poses(model, images, run, "on").refined  # the refined model comes back
+
+
+def test_later_steps_follow_the_record_but_never_a_refined_model_of_other_poses(
+        turned, tmp_path, caplog):
+    model, images = _paths(turned)
+    run = tmp_path / "run"
+    assert not recorded_poses(model, images, run).refined  # nothing refined yet
+    choose_poses(model, images, run, "auto")
+    project, project_images, choice = posed_project(turned, None, run)
+    assert choice.refined and project == refined_dir(run) / "sparse" / "0"
+    assert project_images == images
+    turned_project(turned, SAMPLE, pixels=2.0, seed=1)  # the user's model changed since
+    with caplog.at_level(logging.WARNING):
+        choice = recorded_poses(model, images, run)
+    assert not choice.refined and "another model" in caplog.text
+
+
+def test_an_unknown_mode_is_an_input_error(tmp_path):
+    with pytest.raises(InputError, match="auto, on, off"):
+        choose_poses(*_paths(SAMPLE), tmp_path / "run", "maybe")
+
+
+def test_the_refined_model_keeps_every_image_and_point(turned, tmp_path):
+    model, images = _paths(turned)
+    choice = choose_poses(model, images, tmp_path / "run", "on")
+    given, refined = pycolmap.Reconstruction(str(model)), pycolmap.Reconstruction(
+        str(choice.model_dir))
+    assert sorted(refined.images) == sorted(given.images)
+    assert refined.num_points3D() == given.num_points3D()
