@@ -106,15 +106,18 @@ def look_at(center: np.ndarray, target: np.ndarray, up=(0.0, -1.0, 0.0)) -> np.n
     return out
 
 
-def turned_project(root: Path, source: Path, pixels: float = 2.0, seed: int = 0) -> Path:
+def turned_project(root: Path, source: Path, pixels: float = 2.0, seed: int = 0,
+                   images: list[int] | None = None) -> Path:
     """A copy of the project ``source`` (``sparse/0`` and ``images/``, linked) at ``root`` with
-    every camera turned about its centre by about ``pixels`` px (its points kept), as poses
-    from a tracker are."""
+    every camera (or those of the image ids ``images``) turned about its centre by about
+    ``pixels`` px (the points kept), as poses from a tracker are."""
     from aacvp_cli.geometry.camera import turn_camera
 
     rec = pycolmap.Reconstruction(str(source / "sparse" / "0"))
     rng = np.random.default_rng(seed)
     for image in rec.images.values():
+        if images is not None and image.image_id not in images:
+            continue
         focal = rec.cameras[image.camera_id].calibration_matrix()[0, 0]
         frame = rec.frames[image.frame_id]
         pose = turn_camera(frame.rig_from_world.matrix(), rng.normal(0, pixels / focal, 3))

@@ -45,6 +45,7 @@ class RefineReport:
     moved_median: float
     moved_max: float
     extent: float
+    refined_images: int | None = None  # poses refined (the others held fixed)
 
 
 @contextlib.contextmanager
@@ -66,17 +67,45 @@ def _centres(rec, ids: list[int]) -> np.ndarray:
     return np.array([rec.images[i].projection_center() for i in ids])
 
 
-def refine_model(model_dir: Path, out_dir: Path) -> RefineReport:
+def image_errors(rec) -> dict[int, float]:
+    """Mean reprojection error (px) of each registered image's own observations, from its
+    pose and camera (distortion included; NaN for an image that observes no point)."""
+    errors = {}
+    for image_id, image in rec.images.items():
+        if not image.has_pose:
+            continue
+        observed = [p for p in image.points2D if p.has_point3D()]
+        if not observed:
+            errors[image_id] = float("nan")
+            continue
+        xyz = np.array([rec.points3D[p.point3D_id].xyz for p in observed])
+        pose = image.cam_from_world().matrix()
+        cam = xyz @ pose[:, :3].T + pose[:, 3]
+        uv = rec.cameras[image.camera_id].img_from_cam(cam)
+        errors[image_id] = float(np.linalg.norm(uv - np.array([p.xy for p in observed]),
+                                                axis=1).mean())
+    return errors
+
+
+def refine_model(model_dir: Path, out_dir: Path,
+                 images: set[int] | None = None) -> RefineReport:
     """Write the bundle-adjusted model of ``model_dir`` to ``out_dir`` (binary; written to a
     temporary folder beside it, then moved into place). ``InputError`` when the model has too
-    few images or points to adjust."""
+    few images or points to adjust.
+
+    ``images`` None: every pose is refined (global bundle adjustment, then the similarity
+    back onto the original camera centres). Else only those images' poses are refined, with
+    every other pose held fixed (they keep the frame and the units; at least two must stay).
+    The points are refined either way; the intrinsics never are."""
     import pycolmap
 
     rec = read_reconstruction(model_dir)
-    ids = sorted(rec.images)
+    ids = sorted(i for i, image in rec.images.items() if image.has_pose)
     if len(ids) < 3 or rec.num_points3D() < 10:
         raise InputError(f"The model in {model_dir} has {len(ids)} images and "
                          f"{rec.num_points3D()} points: too few to refine.")
+    if images is not None and len(set(ids) - set(images)) < 2:
+        images = None  # fewer than two fixed poses cannot hold the frame: refine them all
     rec.update_point_3d_errors()  # the stored errors may be stale (edited poses)
     before, error_before = _centres(rec, ids), rec.compute_mean_reprojection_error()
     options = pycolmap.BundleAdjustmentOptions()
@@ -85,12 +114,24 @@ def refine_model(model_dir: Path, out_dir: Path) -> RefineReport:
     options.refine_extra_params = False
     options.print_summary = False
     with quiet_pycolmap(), _no_native_stderr():  # glog's lines ignore minloglevel here
-        pycolmap.bundle_adjustment(rec, options)
-    back = pycolmap.estimate_sim3d(_centres(rec, ids), before)
-    if back is None:
-        raise InputError(f"The refined cameras of {model_dir} could not be aligned with the "
-                         "original ones (are the camera centres all in one place?).")
-    rec.transform(back)
+        if images is None:
+            pycolmap.bundle_adjustment(rec, options)
+        else:
+            config = pycolmap.BundleAdjustmentConfig()
+            for image_id in ids:
+                config.add_image(image_id)
+                if image_id not in images:
+                    config.set_constant_rig_from_world_pose(rec.images[image_id].frame_id)
+            for camera_id in {rec.images[i].camera_id for i in ids}:
+                config.set_constant_cam_intrinsics(camera_id)
+            pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    if images is None:
+        back = pycolmap.estimate_sim3d(_centres(rec, ids), before)
+        if back is None:
+            raise InputError(f"The refined cameras of {model_dir} could not be aligned with "
+                             "the original ones (are the camera centres all in one place?).")
+        rec.transform(back)
+    rec.update_point_3d_errors()  # the adjuster itself does not
     moved = np.linalg.norm(_centres(rec, ids) - before, axis=1)
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -102,14 +143,16 @@ def refine_model(model_dir: Path, out_dir: Path) -> RefineReport:
     partial.rename(out_dir)
     return RefineReport(len(ids), rec.num_points3D(), float(error_before),
                         float(rec.compute_mean_reprojection_error()), float(np.median(moved)),
-                        float(moved.max()), float(np.ptp(before, axis=0).max()))
+                        float(moved.max()), float(np.ptp(before, axis=0).max()),
+                        len(ids) if images is None else len(images))
 
 
-#: ``aacvp reconstruct --refine-poses`` values: refine when the poses reproject at
-#: ``REFINE_FROM`` px or more (auto), always, or never.
+#: ``aacvp reconstruct --refine-poses`` values: refine where images reproject at
+#: ``REFINE_FROM`` px or more (auto), every pose (on), or never (off).
 POSE_MODES = ("auto", "on", "off")
 
-#: ``--refine-poses auto`` refines from this mean reprojection error (px) up.
+#: ``--refine-poses auto`` refines the poses of images whose own points reproject at this
+#: many pixels or more (mean).
 REFINE_FROM = WELL_POSED_ERROR
 
 #: The record of a run folder's refined model (``RUN/refined/refine.json``).
@@ -172,51 +215,62 @@ def _report(record: dict) -> RefineReport | None:
         return None
 
 
+def poorly_posed(model_dir: Path) -> tuple[set[int], int]:
+    """``(ids, registered)``: the images whose own observations reproject at ``REFINE_FROM``
+    px or more (mean), and how many images have a pose."""
+    errors = image_errors(read_reconstruction(model_dir))
+    return {i for i, e in errors.items() if e >= REFINE_FROM}, len(errors)
+
+
 def choose_poses(model_dir: Path, image_dir: Path, run_dir: Path, mode: str) -> PoseChoice:
     """Decide which poses a run uses and refine them into ``RUN/refined`` when it is asked
-    (``mode`` ``on``) or when they reproject at ``REFINE_FROM`` px or more (``auto``).
+    (``mode`` ``on``: every pose) or when images reproject their own points at
+    ``REFINE_FROM`` px or more (``auto``): every pose when they are half the images or more
+    (the whole model is off, as SLAM poses are), else only theirs, with the others held fixed
+    (a block registered badly, as in a ring; the others keep the frame).
 
     A refined model already there is reused when it was made from this very model (same
-    fingerprint of the model files and image folder). The record says afterwards whether the
-    refined model is in use, so that ``fuse``, ``depth`` and ``eval sparse`` on the run folder
-    follow the same choice (:func:`recorded_poses`).
+    fingerprint of the model files and image folder) with the same number of poses refined.
+    The record says afterwards whether the refined model is in use, so that ``fuse``,
+    ``depth``, ``adapt`` and ``eval sparse`` on the run folder follow the same choice
+    (:func:`recorded_poses`).
     """
     from aacvp_cli.scene.undistort import model_fingerprint
 
     if mode not in POSE_MODES:
         raise InputError(f"--refine-poses {mode}: choose one of {', '.join(POSE_MODES)}.")
     out = refined_dir(run_dir)
-    source = model_fingerprint(model_dir, image_dir)
     record = _read_record(out)
-    reusable = (record is not None and record["source"] == source and _report(record) is not None
-                and (out / "sparse" / "0").is_dir())
     if mode == "off":
         if record is not None and record.get("in_use"):
             write_record(out, record["source"], _report(record), in_use=False)
         return PoseChoice(Path(model_dir), False, "the project's own (--refine-poses off).")
-    error = _report(record).error_before if reusable else reprojection_error(model_dir)
-    if mode == "auto" and error < REFINE_FROM:
+    poorly, registered = poorly_posed(model_dir)
+    if mode == "auto" and not poorly:
         if record is not None and record.get("in_use"):
             write_record(out, record["source"], _report(record), in_use=False)
         return PoseChoice(Path(model_dir), False,
-                          f"the project's own: they reproject the sparse points at {error:.2f} "
-                          f"px, below the {REFINE_FROM:g} px from which --refine-poses auto "
-                          "refines them.")
-    if reusable:
-        report = _report(record)
-    else:
-        log.info("Bundle-adjusting the poses of %s (they reproject at %.2f px) into %s.",
-                 model_dir, error, out)
-        report = refine_model(model_dir, out / "sparse" / "0")
+                          f"the project's own: no image reprojects its points at "
+                          f"{REFINE_FROM:g} px or more, where --refine-poses auto starts.")
+    images = None if mode == "on" or 2 * len(poorly) >= registered else poorly
+    wanted = registered if images is None else len(images)
+    source = model_fingerprint(model_dir, image_dir)
+    report = _report(record) if record is not None and record["source"] == source else None
+    if (report is None or report.refined_images != wanted
+            or not (out / "sparse" / "0").is_dir()):
+        log.info("Bundle-adjusting %s of the %d poses of %s into %s.",
+                 "all" if images is None else len(images), registered, model_dir, out)
+        report = refine_model(model_dir, out / "sparse" / "0", images)
     write_record(out, source, report, in_use=True)
-    why = ("--refine-poses on" if mode == "on" else
-           f"--refine-poses auto refines from {REFINE_FROM:g} px")
+    scope = ("every pose" if images is None else
+             f"the {len(images)} of {registered} poses that reprojected at "
+             f"{REFINE_FROM:g} px or more (the others held fixed)")
     return PoseChoice(out / "sparse" / "0", True,
-                      f"bundle-adjusted into {out} ({why}): the sparse points reproject at "
+                      f"bundle-adjusted {scope} into {out}: the sparse points reproject at "
                       f"{report.error_after:.2f} px instead of {report.error_before:.2f}; "
-                      f"the cameras moved a median {report.moved_median:.3g} "
-                      f"({report.moved_median / max(report.extent, 1e-12):.1%} of their "
-                      "extent).", report)
+                      f"the cameras moved a median {report.moved_median:.3g} (at most "
+                      f"{report.moved_max:.3g}, {report.moved_max / max(report.extent, 1e-12):.1%} "
+                      "of their extent).", report)
 
 
 def recorded_poses(model_dir: Path, image_dir: Path, run_dir: Path) -> PoseChoice:

@@ -8,6 +8,7 @@ import json
 import logging
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 import pytest
 
@@ -15,6 +16,8 @@ from aacvp_cli.errors import InputError
 from aacvp_cli.scene.refine import (
     REFINE_FROM,
     choose_poses,
+    image_errors,
+    poorly_posed,
     posed_project,
     recorded_poses,
     refined_dir,
@@ -29,6 +32,11 @@ SAMPLE = Path(__file__).resolve().parents[2] / "sample_data" / "synthetic_room"
 def turned(tmp_path) -> Path:
     """The sample project with every camera turned by about 2 px."""
     return turned_project(tmp_path / "project", SAMPLE, pixels=2.0)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    cos = (np.trace(a[:3, :3] @ b[:3, :3].T) - 1) / 2
+    return float(np.arccos(np.clip(cos, -1, 1)))
 
 
 def _paths(project: Path) -> tuple[Path, Path]:
@@ -51,6 +59,26 @@ def test_auto_refines_poses_that_reproject_poorly_and_reuses_the_result(turned, 
     assert (choice.model_dir / "images.bin").stat().st_mtime_ns == written  # not redone
 
 
+def test_auto_refines_only_a_few_poorly_posed_images_against_the_others(tmp_path):
+    project = turned_project(tmp_path / "project", SAMPLE, pixels=3.0, images=[2, 3])
+    model, images = _paths(project)
+    assert poorly_posed(model) == ({2, 3}, 12)
+    choice = choose_poses(model, images, tmp_path / "run", "auto")
+    assert choice.refined and choice.report.refined_images == 2
+    exact = pycolmap.Reconstruction(str(SAMPLE / "sparse" / "0"))
+    given = pycolmap.Reconstruction(str(model))
+    refined = pycolmap.Reconstruction(str(choice.model_dir))
+    for image_id in exact.images:
+        true = exact.images[image_id].cam_from_world().matrix()
+        after = refined.images[image_id].cam_from_world().matrix()
+        if image_id in (2, 3):
+            before = given.images[image_id].cam_from_world().matrix()
+            assert _angle(after, true) < 0.2 * _angle(before, true)
+        else:
+            assert np.allclose(after, true, atol=1e-12)  # held fixed: frame and units kept
+    assert max(image_errors(refined).values()) < REFINE_FROM
+
+
 def test_auto_keeps_poses_that_reproject_well(tmp_path):
     model, images = _paths(SAMPLE)
     run = tmp_path / "run"
@@ -58,7 +86,7 @@ def test_auto_keeps_poses_that_reproject_well(tmp_path):
     choice = choose_poses(model, images, run, "auto")
     assert not choice.refined and choice.model_dir == model and choice.report is None
     assert not refined_dir(run).exists()
-    assert "below" in choice.reason
+    assert "no image reprojects" in choice.reason
 
 
 def test_on_refines_anyway_and_off_hands_the_run_back_to_the_project(tmp_path):
