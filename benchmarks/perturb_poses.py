@@ -31,10 +31,11 @@ from aacvp_cli.geometry.camera import random_turn, turn_camera  # noqa: E402
 
 
 def perturb_scene(src: Path, dst: Path, pixels: float, rng: np.random.Generator,
-                  views: int | None = None) -> float:
+                  views: int | None = None, focal_error: float = 0.0) -> float:
     """Write ``dst`` as ``src`` with perturbed poses (``views``: only a block of that many
-    consecutive images, the others exact); returns the RMS centre shift of the turned images
-    in pixels."""
+    consecutive images, the others exact; ``focal_error``: also scale those images' focal
+    lengths by ``1 + focal_error / 100`` in the model, a calibration error no pose explains);
+    returns the RMS centre shift of the turned images in pixels."""
     import pycolmap
 
     dst.mkdir(parents=True, exist_ok=True)
@@ -57,6 +58,13 @@ def perturb_scene(src: Path, dst: Path, pixels: float, rng: np.random.Generator,
         frame = rec.frames[image.frame_id]  # trivial rigs: the frame's pose is the camera's
         pose = turn_camera(frame.rig_from_world.matrix(), turn)
         frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(pose[:, :3]), pose[:, 3])
+        if focal_error:
+            camera = rec.cameras[image.camera_id]
+            if sum(i.camera_id == image.camera_id for i in rec.images.values()) > 1:
+                raise SystemExit(f"--focal needs a camera per image; {image.name} shares one")
+            params = np.array(camera.params)
+            params[camera.focal_length_idxs()] *= 1 + focal_error / 100
+            camera.params = params
     rec.update_point_3d_errors()  # so that the model's errors are those of the new poses
     out = dst / "sparse" / "0"
     out.mkdir(parents=True, exist_ok=True)
@@ -74,6 +82,9 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=None,
                         help="turn only a block of this many consecutive images per scene "
                         "(the others keep their exact poses; default: every image)")
+    parser.add_argument("--focal", type=float, default=0.0,
+                        help="also make the perturbed images' focal lengths this many per "
+                        "cent too long in the model (their images stay as they are)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
@@ -86,7 +97,7 @@ def main() -> None:
         raise SystemExit(f"no project (sparse/0) and no synthetic scene (scene_*/synth.json) "
                          f"in {args.src}")
     for scene, target in zip(scenes, targets, strict=True):
-        rms = perturb_scene(scene, target, args.pixels, rng, args.views)
+        rms = perturb_scene(scene, target, args.pixels, rng, args.views, args.focal)
         which = "poses" if args.views is None else f"{args.views} poses"
         print(f"{scene.name}: {which} turned, RMS centre shift {rms:.2f} px")
 

@@ -128,3 +128,14 @@ def turned_project(root: Path, source: Path, pixels: float = 2.0, seed: int = 0,
         (root / "images").symlink_to(source / "images", target_is_directory=True)
     return root
 
+
+
+def jitter_keypoints(project: Path, images: list[int], pixels: float, seed: int = 0) -> None:
+    """Move the keypoints of the image ids ``images`` in ``project/sparse/0`` by Gaussian
+    noise of ``pixels`` px per axis, in place: errors that no pose explains (bad matches)."""
+    rec = pycolmap.Reconstruction(str(project / "sparse" / "0"))
+    rng = np.random.default_rng(seed)
+    for image_id in images:
+        for point in rec.images[image_id].points2D:
+            point.xy = point.xy + rng.normal(0.0, pixels, 2)
+    rec.write(str(project / "sparse" / "0"))

@@ -30,22 +30,15 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Bundle-adjust the poses (intrinsics fixed, units kept) into a copy of the project,
         for poses that reproject the sparse points at a pixel or more (SLAM, trackers)."""
-        from aacvp_cli.io.layout import OutputLayout, default_output_dir
         from aacvp_cli.scene.colmap import resolve_project
-        from aacvp_cli.scene.refine import WELL_POSED_ERROR, refine_model, write_record
-        from aacvp_cli.scene.undistort import model_fingerprint
+        from aacvp_cli.scene.refine import WELL_POSED_ERROR, refine_model
 
         paths = resolve_project(project, images, model)
-        out = (Path(out).expanduser() if out is not None
-               else OutputLayout(default_output_dir(paths.root)).refined_dir)
+        out = Path(out).expanduser() if out is not None else paths.root / "aacvp" / "refined"
         target = out / "sparse" / "0"
         if target.exists() and not overwrite:
             raise InputError(f"{target} already holds a model; pass --overwrite to replace it.")
         report = refine_model(paths.model_dir, target)
-        # the record lets `aacvp reconstruct PROJECT` reuse this model (default OUT: its
-        # run folder's refined/), which it then uses only when it decides to
-        write_record(out, model_fingerprint(paths.model_dir, paths.image_dir), report,
-                     in_use=False)
         link = out / "images"
         linked = link.exists() or _link(link, paths.image_dir)
         stdout_console.print(

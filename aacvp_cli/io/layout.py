@@ -35,8 +35,8 @@ class OutputLayout:
     @property
     def refined_dir(self) -> Path:
         """The bundle-adjusted model the run may use (``sparse/0``, its record ``refine.json``;
-        ``scene/refine.py``), the layout ``aacvp refine-poses`` writes as well."""
-        return self.root / "refined"
+        ``scene/refine.py``)."""
+        return self.root / "poses"
 
     @property
     def depth_dir(self) -> Path:

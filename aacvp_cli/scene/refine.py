@@ -155,6 +155,11 @@ POSE_MODES = ("auto", "on", "off")
 #: many pixels or more (mean).
 REFINE_FROM = WELL_POSED_ERROR
 
+#: ``--refine-poses auto`` keeps a refined pose only where it cuts its image's reprojection
+#: error to this share or less: a pose that is the cause leaves only the keypoint noise (on
+#: synthetic scenes and pavilion_chair with turned cameras: 0.10-0.28 of the error before).
+EXPLAINED = 0.5
+
 #: The record of a run folder's refined model (``RUN/refined/refine.json``).
 RECORD_FILE = "refine.json"
 
@@ -191,12 +196,15 @@ def refined_dir(run_dir: Path) -> Path:
     return OutputLayout(Path(run_dir)).refined_dir
 
 
-def write_record(out: Path, source: dict, report: RefineReport, in_use: bool) -> None:
-    """``OUT/refine.json``: the fingerprint of the model refined, the report and whether the
-    run folder's depth maps use the refined model."""
+def write_record(out: Path, source: dict, report: RefineReport | None, in_use: bool,
+                 mode: str, outcome: str = "refined") -> None:
+    """``OUT/refine.json``: the fingerprint of the model refined, the mode it was refined in,
+    the outcome (``refined``, or ``not explained`` when auto found the refinement did not
+    explain the errors), the report and whether the run folder's depth maps use it."""
     from aacvp_cli.io.atomic import atomic_write_text
 
-    record = {"source": source, "report": asdict(report), "in_use": in_use}
+    record = {"source": source, "mode": mode, "outcome": outcome, "in_use": in_use,
+              "report": None if report is None else asdict(report)}
     atomic_write_text(Path(out) / RECORD_FILE, json.dumps(record, indent=2) + "\n")
 
 
@@ -215,6 +223,12 @@ def _report(record: dict) -> RefineReport | None:
         return None
 
 
+def _set_in_use(out: Path, record: dict | None, in_use: bool) -> None:
+    if record is not None and bool(record.get("in_use")) != in_use:
+        write_record(out, record["source"], _report(record), in_use, record.get("mode", "on"),
+                     record.get("outcome", "refined"))
+
+
 def poorly_posed(model_dir: Path) -> tuple[set[int], int]:
     """``(ids, registered)``: the images whose own observations reproject at ``REFINE_FROM``
     px or more (mean), and how many images have a pose."""
@@ -222,49 +236,85 @@ def poorly_posed(model_dir: Path) -> tuple[set[int], int]:
     return {i for i, e in errors.items() if e >= REFINE_FROM}, len(errors)
 
 
+def _explained(model_dir: Path, target: Path, images: set[int] | None,
+               report: RefineReport) -> set[int] | None | bool:
+    """What of ``--refine-poses auto``'s refinement to keep: True (all of it), False
+    (nothing), or the image ids (fewer than ``images``) whose refined pose at least
+    ``EXPLAINED``-folds their error. Refining every pose is kept when the mean error fell so."""
+    if images is None:
+        return report.error_after <= EXPLAINED * report.error_before
+    before = image_errors(read_reconstruction(model_dir))
+    after = image_errors(read_reconstruction(target))
+    kept = {i for i in images if after[i] <= EXPLAINED * before[i]}
+    return True if kept == images else (kept or False)
+
+
 def choose_poses(model_dir: Path, image_dir: Path, run_dir: Path, mode: str) -> PoseChoice:
     """Decide which poses a run uses and refine them into ``RUN/refined`` when it is asked
     (``mode`` ``on``: every pose) or when images reproject their own points at
     ``REFINE_FROM`` px or more (``auto``): every pose when they are half the images or more
     (the whole model is off, as SLAM poses are), else only theirs, with the others held fixed
-    (a block registered badly, as in a ring; the others keep the frame).
+    (a block registered badly; the others keep the frame). ``auto`` keeps a refined pose only
+    where it explains the error: where it cuts the image's error to ``EXPLAINED`` of what it
+    was or less (every pose: the mean error); where it does not, the error is not the pose's
+    (calibration, matches) and moving the camera trades it for another one.
 
-    A refined model already there is reused when it was made from this very model (same
-    fingerprint of the model files and image folder) with the same number of poses refined.
-    The record says afterwards whether the refined model is in use, so that ``fuse``,
-    ``depth``, ``adapt`` and ``eval sparse`` on the run folder follow the same choice
-    (:func:`recorded_poses`).
+    The outcome is reused while the model is the same (fingerprint of the model files and
+    image folder) and the mode too. The record says whether the refined model is in use, so
+    that ``fuse``, ``depth``, ``adapt`` and ``eval sparse`` on the run folder follow the same
+    choice (:func:`recorded_poses`).
     """
     from aacvp_cli.scene.undistort import model_fingerprint
 
     if mode not in POSE_MODES:
         raise InputError(f"--refine-poses {mode}: choose one of {', '.join(POSE_MODES)}.")
     out = refined_dir(run_dir)
+    target = out / "sparse" / "0"
     record = _read_record(out)
+    own = Path(model_dir)
     if mode == "off":
-        if record is not None and record.get("in_use"):
-            write_record(out, record["source"], _report(record), in_use=False)
-        return PoseChoice(Path(model_dir), False, "the project's own (--refine-poses off).")
+        _set_in_use(out, record, False)
+        return PoseChoice(own, False, "the project's own (--refine-poses off).")
     poorly, registered = poorly_posed(model_dir)
     if mode == "auto" and not poorly:
-        if record is not None and record.get("in_use"):
-            write_record(out, record["source"], _report(record), in_use=False)
-        return PoseChoice(Path(model_dir), False,
-                          f"the project's own: no image reprojects its points at "
+        _set_in_use(out, record, False)
+        return PoseChoice(own, False, f"the project's own: no image reprojects its points at "
                           f"{REFINE_FROM:g} px or more, where --refine-poses auto starts.")
-    images = None if mode == "on" or 2 * len(poorly) >= registered else poorly
-    wanted = registered if images is None else len(images)
     source = model_fingerprint(model_dir, image_dir)
-    report = _report(record) if record is not None and record["source"] == source else None
-    if (report is None or report.refined_images != wanted
-            or not (out / "sparse" / "0").is_dir()):
-        log.info("Bundle-adjusting %s of the %d poses of %s into %s.",
-                 "all" if images is None else len(images), registered, model_dir, out)
-        report = refine_model(model_dir, out / "sparse" / "0", images)
-    write_record(out, source, report, in_use=True)
-    scope = ("every pose" if images is None else
-             f"the {len(images)} of {registered} poses that reprojected at "
-             f"{REFINE_FROM:g} px or more (the others held fixed)")
+    if record is not None and record["source"] == source and record.get("mode") == mode:
+        report = _report(record)
+        if record.get("outcome") == "not explained":
+            _set_in_use(out, record, False)
+            return PoseChoice(own, False, _unexplained(report))
+        if report is not None and target.is_dir():
+            _set_in_use(out, record, True)
+            return _refined(out, report, registered)
+    images = None if mode == "on" or 2 * len(poorly) >= registered else poorly
+    log.info("Bundle-adjusting %s of the %d poses of %s into %s.",
+             "all" if images is None else len(images), registered, model_dir, out)
+    report = refine_model(model_dir, target, images)
+    keep = True if mode == "on" else _explained(model_dir, target, images, report)
+    if keep is False:
+        shutil.rmtree(target, ignore_errors=True)
+        write_record(out, source, report, False, mode, "not explained")
+        return PoseChoice(own, False, _unexplained(report))
+    if keep is not True:  # only some of them: refine those alone, from the project's poses
+        report = refine_model(model_dir, target, keep)
+    write_record(out, source, report, True, mode)
+    return _refined(out, report, registered)
+
+
+def _unexplained(report: RefineReport) -> str:
+    return (f"the project's own: bundle adjustment did not explain their reprojection error "
+            f"(at best {report.error_before:.2f} -> {report.error_after:.2f} px; a pose that "
+            f"is the cause falls to {EXPLAINED:g} of it or less), so it is not a pose's.")
+
+
+def _refined(out: Path, report: RefineReport, registered: int) -> PoseChoice:
+    count = report.refined_images if report.refined_images is not None else registered
+    scope = ("every pose" if count >= registered else
+             f"the {count} of {registered} poses that reprojected at {REFINE_FROM:g} px or "
+             "more (the others held fixed)")
     return PoseChoice(out / "sparse" / "0", True,
                       f"bundle-adjusted {scope} into {out}: the sparse points reproject at "
                       f"{report.error_after:.2f} px instead of {report.error_before:.2f}; "

@@ -31,7 +31,7 @@ def test_turned_poses_are_refined_recorded_and_followed(turned, weights, monkeyp
     result = run("reconstruct", turned, "--weights", weights, "--no-fuse", *FAST)
     assert result.exit_code == 0, result.output
     assert "refined poses" in result.output
-    refined = turned / "aacvp" / "refined" / "sparse" / "0"
+    refined = turned / "aacvp" / "poses" / "sparse" / "0"
     record = _record(turned)
     assert record["poses"]["refined"] is True
     assert record["poses"]["model"] == str(refined)
@@ -68,7 +68,7 @@ def test_well_posed_projects_keep_their_poses(tmp_path, weights):
     result = run("reconstruct", project, "--weights", weights, "--no-fuse", *FAST)
     assert result.exit_code == 0, result.output
     assert _record(project)["poses"]["refined"] is False
-    assert not (project / "aacvp" / "refined").exists()
+    assert not (project / "aacvp" / "poses").exists()
 
 
 def test_an_unknown_refine_poses_value_is_one_sentence(turned, weights):

@@ -23,7 +23,7 @@ from aacvp_cli.scene.refine import (
     refined_dir,
     reprojection_error,
 )
-from tests.colmap_projects import turned_project
+from tests.colmap_projects import jitter_keypoints, turned_project
 
 SAMPLE = Path(__file__).resolve().parents[2] / "sample_data" / "synthetic_room"
 
@@ -77,6 +77,36 @@ def test_auto_refines_only_a_few_poorly_posed_images_against_the_others(tmp_path
         else:
             assert np.allclose(after, true, atol=1e-12)  # held fixed: frame and units kept
     assert max(image_errors(refined).values()) < REFINE_FROM
+
+
+def test_auto_keeps_only_the_refined_poses_that_explain_their_error(tmp_path):
+    project = turned_project(tmp_path / "project", SAMPLE, pixels=3.0, images=[2, 3])
+    jitter_keypoints(project, [7], pixels=2.0)  # its error is its matches', not its pose's
+    model, images = _paths(project)
+    assert poorly_posed(model)[0] == {2, 3, 7}
+    choice = choose_poses(model, images, tmp_path / "run", "auto")
+    assert choice.refined and choice.report.refined_images == 2
+    given = pycolmap.Reconstruction(str(model))
+    refined = pycolmap.Reconstruction(str(choice.model_dir))
+    assert np.allclose(refined.images[7].cam_from_world().matrix(),
+                       given.images[7].cam_from_world().matrix(), atol=1e-12)
+
+
+def test_auto_keeps_the_project_poses_when_refining_explains_nothing(tmp_path, caplog):
+    project = turned_project(tmp_path / "project", SAMPLE, pixels=0.0)
+    jitter_keypoints(project, [2, 3], pixels=2.0)
+    model, images = _paths(project)
+    run = tmp_path / "run"
+    assert poorly_posed(model)[0] == {2, 3}
+    choice = choose_poses(model, images, run, "auto")
+    assert not choice.refined and choice.model_dir == model and "did not explain" in choice.reason
+    record = json.loads((refined_dir(run) / "refine.json").read_text())
+    assert record["outcome"] == "not explained" and record["in_use"] is False
+    assert not (refined_dir(run) / "sparse" / "0").exists()
+    with caplog.at_level(logging.INFO, logger="aacvp_cli"):
+        again = choose_poses(model, images, run, "auto")
+    assert not again.refined and "Bundle-adjusting" not in caplog.text  # the verdict is kept
+    assert not recorded_poses(model, images, run).refined
 
 
 def test_auto_keeps_poses_that_reproject_well(tmp_path):
