@@ -1,11 +1,15 @@
-"""Bundle adjustment of a project's sparse model, in the project's own frame and units: for
-poses from SLAM, a tracker or another tool that reproject the sparse points poorly (the depth
-network needs poses that agree with the images to about a pixel; README "Limitations").
+"""Bundle adjustment of a project's sparse model, in the project's own frame and units, and
+which poses a run folder uses: for poses from SLAM, a tracker or another tool that reproject
+the sparse points poorly (the depth network needs poses that agree with the images to well
+under a pixel; README "Poses").
 
-pycolmap's global bundle adjustment with the intrinsics held fixed, then the similarity
-(Umeyama on the camera centres, ``pycolmap.estimate_sim3d``) that puts the refined cameras back
-onto the original ones: bundle adjustment leaves scale, rotation and position free (on the
-kitchen it moved the scale by 1.2x), and depth ranges and outputs must stay in the user's units.
+Every pose: pycolmap's global bundle adjustment with the intrinsics held fixed, then the
+similarity (Umeyama on the camera centres, ``pycolmap.estimate_sim3d``) that puts the refined
+cameras back onto the original ones (bundle adjustment leaves scale, rotation and position
+free; on the kitchen it moved the scale by 1.2x). Some poses: the same with every other pose
+held fixed, which keeps the frame by itself. ``choose_poses`` decides for ``aacvp
+reconstruct --refine-poses``; ``posed_project`` is what every step opening a run folder's
+project goes through, so that depth maps, fusion, adaptation and the sparse check agree.
 """
 
 from __future__ import annotations
@@ -27,8 +31,8 @@ from aacvp_cli.scene.colmap import quiet_pycolmap, read_reconstruction
 
 log = logging.getLogger(__name__)
 
-#: Below this mean reprojection error (px) the poses already agree with the images; refining
-#: them then gained nothing on the scenes measured and cost 0.19 of the temple's sparse check.
+#: Below this reprojection error (px) the poses agree with the images well enough: the network
+#: loses about 4 % of its accurate synthetic pixels at 0.7 px, 17 % at 1.0 px (README "Poses").
 WELL_POSED_ERROR = 1.0
 
 
@@ -160,7 +164,7 @@ REFINE_FROM = WELL_POSED_ERROR
 #: synthetic scenes and pavilion_chair with turned cameras: 0.10-0.28 of the error before).
 EXPLAINED = 0.5
 
-#: The record of a run folder's refined model (``RUN/refined/refine.json``).
+#: The record of a run folder's refined model (``RUN/poses/refine.json``).
 RECORD_FILE = "refine.json"
 
 
