@@ -98,11 +98,14 @@ def test_auto_keeps_the_project_poses_when_refining_explains_nothing(tmp_path, c
     model, images = _paths(project)
     run = tmp_path / "run"
     assert poorly_posed(model)[0] == {2, 3}
-    choice = choose_poses(model, images, run, "auto")
+    with caplog.at_level(logging.INFO, logger="aacvp_cli"):
+        choice = choose_poses(model, images, run, "auto")
+    assert "Bundle-adjusting" in caplog.text  # the check can see a bundle adjustment
     assert not choice.refined and choice.model_dir == model and "did not explain" in choice.reason
     record = json.loads((refined_dir(run) / "refine.json").read_text())
     assert record["outcome"] == "not explained" and record["in_use"] is False
     assert not (refined_dir(run) / "sparse" / "0").exists()
+    caplog.clear()
     with caplog.at_level(logging.INFO, logger="aacvp_cli"):
         again = choose_poses(model, images, run, "auto")
     assert not again.refined and "Bundle-adjusting" not in caplog.text  # the verdict is kept
