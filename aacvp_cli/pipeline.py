@@ -381,14 +381,17 @@ def depth(
     """Depth maps of ``refs`` (ids or names; None: every image) of ``project`` into ``out``
     (default ``PROJECT/aacvp``): checks the weights, chooses the poses (``refine_poses``:
     ``auto``/``on``/``off``, see ``scene.refine.choose_poses``; None: those the run folder
-    already uses), loads the project (an unreadable image fails alone), resolves ``refs`` and
-    runs :func:`depth_maps` inside ``progress("depth")``."""
+    already uses, ``auto`` for a run folder that has not decided yet), loads the project (an
+    unreadable image fails alone), resolves ``refs`` and runs :func:`depth_maps` inside
+    ``progress("depth")``."""
     from aacvp_cli.scene.colmap import load_scene
-    from aacvp_cli.scene.refine import posed_project
+    from aacvp_cli.scene.refine import has_record, posed_project
 
     resolve_weights(weights)
     project = select_model(project, model)
     out_dir = output_dir(project, images, out)
+    if refine_poses is None and not has_record(out_dir):
+        refine_poses = "auto"
     posed, posed_images, poses = posed_project(project, images, out_dir, refine_poses)
     scene = load_scene(posed, images=posed_images, out_dir=out_dir, check_images=False)
     indices = resolve_refs(scene, refs)
@@ -408,13 +411,14 @@ def adapt(project: Path, out: Path | None = None, images: Path | None = None,
 
     ``config`` is an ``AdaptConfig`` (its ``device`` may be ``auto``); ``threads``: torch CPU
     threads (None or 0: leave torch's default). The poses are those the run folder uses
-    (``scene.refine.recorded_poses``). The input errors (project, device, weights,
-    too few sparse points) are raised before ``progress("adapt")`` is entered.
+    (``scene.refine.recorded_poses``; ``auto`` in a run folder that has not decided yet).
+    The input errors (project, device, weights, too few sparse points) are raised before
+    ``progress("adapt")`` is entered.
     """
     import torch
 
     from aacvp_cli.inference.engine import resolve_device
-    from aacvp_cli.scene.refine import posed_project
+    from aacvp_cli.scene.refine import has_record, posed_project
     from aacvp_cli.training.adapt import adapt as fine_tune
     from aacvp_cli.training.adapt import prepare_project
     from aacvp_cli.training.config import AdaptConfig
@@ -423,7 +427,8 @@ def adapt(project: Path, out: Path | None = None, images: Path | None = None,
         torch.set_num_threads(threads)
     project = select_model(project, model)
     out_dir = output_dir(project, images, out)
-    project, images, poses = posed_project(project, images, out_dir)
+    project, images, poses = posed_project(project, images, out_dir,
+                                           None if has_record(out_dir) else "auto")
     config = config or AdaptConfig()
     config = dataclasses.replace(config, device=str(resolve_device(config.device)))
     resolve_weights(weights)

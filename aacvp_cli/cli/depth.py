@@ -16,6 +16,7 @@ from aacvp_cli.cli.options import (
     RAY,
     CoarseWindowOpt,
     CpusPerWorkerOpt,
+    DepthPosesOpt,
     DepthRangeOpt,
     DeviceOpt,
     FarPlanesOpt,
@@ -150,12 +151,13 @@ def depth_command(
     device: DeviceOpt = "auto",
     threads: ThreadsOpt = None,
     overwrite: OverwriteOpt = False,
+    refine_poses: DepthPosesOpt = None,
 ) -> None:
     """Depth map of one reference image (--ref: id or name) with its sources and range.
 
     Writes depth/, confidence/ and preview/ files of the image, its views.json entry and run.json
-    under --run (default PROJECT/aacvp), with the poses the run folder uses (its refined ones
-    when `aacvp reconstruct` refined them).
+    under --run (default PROJECT/aacvp), with the poses the run folder uses (refined where
+    they needed it: --refine-poses).
     """
     refs = split_refs(ref)
     if not refs:
@@ -169,7 +171,8 @@ def depth_command(
                           refine=refine, pixel_interval=pixel_interval,
                           coarse_window=coarse_window, far_planes=far_planes)
     result = depth(project, images, out, refs, config, weights, overwrite,
-                   progress=StageBars(echo_failures=len(refs) > 1, transient=True), model=model)
+                   progress=StageBars(echo_failures=len(refs) > 1, transient=True), model=model,
+                   refine_poses=refine_poses)
     summary = result.summary
     show_stage("poses", result.poses)  # refined: the run folder's choice (reconstruct)
     if len(refs) == 1 and summary.failed and summary.input_failures:

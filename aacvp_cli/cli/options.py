@@ -97,6 +97,10 @@ PrecisionOpt = Annotated[
     typer.Option("--precision", help="auto, bf16 or fp32 (auto: bf16 where the device runs it "
                  "natively)."),
 ]
+DepthPosesOpt = Annotated[str | None, typer.Option(
+    "--refine-poses", help="auto, on or off as in reconstruct (default: what the run folder "
+    "already uses, so that its depth maps share their poses; auto in a new run folder).",
+    show_default=False)]
 RefinePosesOpt = Annotated[str, typer.Option(
     "--refine-poses", help="Bundle-adjust the poses (intrinsics fixed, units kept) into the "
     "run folder before the depth stage: auto (when they reproject the sparse points at 1 px "

@@ -164,6 +164,13 @@ REFINE_FROM = WELL_POSED_ERROR
 #: synthetic scenes and pavilion_chair with turned cameras: 0.10-0.28 of the error before).
 EXPLAINED = 0.5
 
+#: Why the project's own poses were kept, by the record's outcome.
+KEPT_REASONS = {
+    "off": "the project's own (--refine-poses off).",
+    "well posed": (f"the project's own: no image reprojects its points at {REFINE_FROM:g} px "
+                   "or more, where --refine-poses auto starts."),
+}
+
 #: The record of a run folder's refined model (``RUN/poses/refine.json``).
 RECORD_FILE = "refine.json"
 
@@ -202,9 +209,10 @@ def refined_dir(run_dir: Path) -> Path:
 
 def write_record(out: Path, source: dict, report: RefineReport | None, in_use: bool,
                  mode: str, outcome: str = "refined") -> None:
-    """``OUT/refine.json``: the fingerprint of the model refined, the mode it was refined in,
-    the outcome (``refined``, or ``not explained`` when auto found the refinement did not
-    explain the errors), the report and whether the run folder's depth maps use it."""
+    """``OUT/refine.json``: the fingerprint of the model, the mode of the decision, its
+    outcome (``refined``; ``not explained`` when auto found the refinement did not explain the
+    errors; ``well posed``; ``off``), the report (None when nothing was refined) and whether
+    the run folder's depth maps use the refined model."""
     from aacvp_cli.io.atomic import atomic_write_text
 
     record = {"source": source, "mode": mode, "outcome": outcome, "in_use": in_use,
@@ -276,23 +284,24 @@ def choose_poses(model_dir: Path, image_dir: Path, run_dir: Path, mode: str) -> 
     target = out / "sparse" / "0"
     record = _read_record(out)
     own = Path(model_dir)
-    if mode == "off":
-        _set_in_use(out, record, False)
-        return PoseChoice(own, False, "the project's own (--refine-poses off).")
-    poorly, registered = poorly_posed(model_dir)
-    if mode == "auto" and not poorly:
-        _set_in_use(out, record, False)
-        return PoseChoice(own, False, f"the project's own: no image reprojects its points at "
-                          f"{REFINE_FROM:g} px or more, where --refine-poses auto starts.")
     source = model_fingerprint(model_dir, image_dir)
     if record is not None and record["source"] == source and record.get("mode") == mode:
-        report = _report(record)
-        if record.get("outcome") == "not explained":
+        report, outcome = _report(record), record.get("outcome")
+        if outcome in KEPT_REASONS or (outcome == "not explained" and report is not None):
             _set_in_use(out, record, False)
-            return PoseChoice(own, False, _unexplained(report))
+            return PoseChoice(own, False, KEPT_REASONS.get(outcome) or _unexplained(report))
         if report is not None and target.is_dir():
             _set_in_use(out, record, True)
-            return _refined(out, report, registered)
+            return _refined(out, report, report.images)
+    if mode == "off":
+        if record is None:
+            write_record(out, source, None, False, mode, "off")
+        _set_in_use(out, record, False)  # a refined model there stays for a later auto run
+        return PoseChoice(own, False, KEPT_REASONS["off"])
+    poorly, registered = poorly_posed(model_dir)
+    if mode == "auto" and not poorly:
+        write_record(out, source, None, False, mode, "well posed")
+        return PoseChoice(own, False, KEPT_REASONS["well posed"])
     images = None if mode == "on" or 2 * len(poorly) >= registered else poorly
     log.info("Bundle-adjusting %s of the %d poses of %s into %s.",
              "all" if images is None else len(images), registered, model_dir, out)
@@ -306,6 +315,11 @@ def choose_poses(model_dir: Path, image_dir: Path, run_dir: Path, mode: str) -> 
         report = refine_model(model_dir, target, keep)
     write_record(out, source, report, True, mode)
     return _refined(out, report, registered)
+
+
+def has_record(run_dir: Path) -> bool:
+    """Whether a run folder has decided its poses (a readable ``RUN/poses/refine.json``)."""
+    return _read_record(refined_dir(run_dir)) is not None
 
 
 def _unexplained(report: RefineReport) -> str:

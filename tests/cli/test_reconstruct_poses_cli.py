@@ -68,7 +68,22 @@ def test_well_posed_projects_keep_their_poses(tmp_path, weights):
     result = run("reconstruct", project, "--weights", weights, "--no-fuse", *FAST)
     assert result.exit_code == 0, result.output
     assert _record(project)["poses"]["refined"] is False
-    assert not (project / "aacvp" / "poses").exists()
+    assert not (project / "aacvp" / "poses" / "sparse").exists()
+
+
+def test_depth_refines_in_a_new_run_folder_and_follows_an_existing_one(turned, weights):
+    one = ["--max-size", "96", "--threads", "1", "--device", "cpu", "--weights", weights]
+    result = run("depth", turned, "--ref", "0000.jpg", *one)
+    assert result.exit_code == 0, result.output
+    assert "refined poses" in result.output and _record(turned)["poses"]["refined"] is True
+    other = turned / "aacvp_off"
+    result = run("reconstruct", turned, "--out", other, "--no-fuse", "--refine-poses", "off",
+                 *FAST, "--weights", weights)
+    assert result.exit_code == 0, result.output
+    result = run("depth", turned, "--out", other, "--ref", "0002.jpg", *one)
+    assert result.exit_code == 0, result.output
+    record = json.loads((other / "run.json").read_text())
+    assert record["poses"]["refined"] is False  # the run folder's choice, not auto
 
 
 def test_an_unknown_refine_poses_value_is_one_sentence(turned, weights):

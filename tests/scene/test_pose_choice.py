@@ -118,8 +118,10 @@ def test_auto_keeps_poses_that_reproject_well(tmp_path):
     assert reprojection_error(model) < REFINE_FROM
     choice = choose_poses(model, images, run, "auto")
     assert not choice.refined and choice.model_dir == model and choice.report is None
-    assert not refined_dir(run).exists()
     assert "no image reprojects" in choice.reason
+    record = json.loads((refined_dir(run) / "refine.json").read_text())
+    assert record["outcome"] == "well posed" and not record["in_use"]  # decided once
+    assert not (refined_dir(run) / "sparse").exists()
 
 
 def test_on_refines_anyway_and_off_hands_the_run_back_to_the_project(tmp_path):
