@@ -102,10 +102,11 @@ DepthPosesOpt = Annotated[str | None, typer.Option(
     "already uses, so that its depth maps share their poses; auto in a new run folder).",
     show_default=False)]
 RefinePosesOpt = Annotated[str, typer.Option(
-    "--refine-poses", help="Bundle-adjust the poses (intrinsics fixed, units kept) into the "
-    "run folder before the depth stage: auto (when they reproject the sparse points at 1 px "
-    "or more, as SLAM and tracker poses do), on, off. depth, fuse, adapt and eval sparse on "
-    "the run folder then use the same poses.")]
+    "--refine-poses", help="Bundle-adjust poses (intrinsics fixed, units kept) into the run "
+    "folder before the depth stage: auto (the images whose sparse points reproject at 1 px or "
+    "more, as SLAM and tracker poses do; kept where it at least halves their error), on "
+    "(every pose), off. depth, fuse, adapt and eval sparse on the run folder then use the "
+    "same poses.")]
 OverwriteOpt = Annotated[
     bool, typer.Option("--overwrite", help="Recompute outputs that already exist and match.")
 ]
