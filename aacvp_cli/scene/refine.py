@@ -245,17 +245,20 @@ def poorly_posed(model_dir: Path) -> tuple[set[int], int]:
     """``(ids, registered)``: the images whose own observations reproject at ``REFINE_FROM``
     px or more (mean), and how many images have a pose."""
     errors = image_errors(read_reconstruction(model_dir))
-    return {i for i, e in errors.items() if e >= REFINE_FROM}, len(errors)
+    return _poorly(errors), len(errors)
 
 
-def _explained(model_dir: Path, target: Path, images: set[int] | None,
+def _poorly(errors: dict[int, float]) -> set[int]:
+    return {i for i, e in errors.items() if e >= REFINE_FROM}
+
+
+def _explained(before: dict[int, float], target: Path, images: set[int] | None,
                report: RefineReport) -> set[int] | None | bool:
     """What of ``--refine-poses auto``'s refinement to keep: True (all of it), False
     (nothing), or the image ids (fewer than ``images``) whose refined pose at least
     ``EXPLAINED``-folds their error. Refining every pose is kept when the mean error fell so."""
     if images is None:
         return report.error_after <= EXPLAINED * report.error_before
-    before = image_errors(read_reconstruction(model_dir))
     after = image_errors(read_reconstruction(target))
     kept = {i for i in images if after[i] <= EXPLAINED * before[i]}
     return True if kept == images else (kept or False)
@@ -298,7 +301,8 @@ def choose_poses(model_dir: Path, image_dir: Path, run_dir: Path, mode: str) -> 
             write_record(out, source, None, False, mode, "off")
         _set_in_use(out, record, False)  # a refined model there stays for a later auto run
         return PoseChoice(own, False, KEPT_REASONS["off"])
-    poorly, registered = poorly_posed(model_dir)
+    before = image_errors(read_reconstruction(model_dir))  # once: the choice and the check
+    poorly, registered = _poorly(before), len(before)
     if mode == "auto" and not poorly:
         write_record(out, source, None, False, mode, "well posed")
         return PoseChoice(own, False, KEPT_REASONS["well posed"])
@@ -306,7 +310,7 @@ def choose_poses(model_dir: Path, image_dir: Path, run_dir: Path, mode: str) -> 
     log.info("Bundle-adjusting %s of the %d poses of %s into %s.",
              "all" if images is None else len(images), registered, model_dir, out)
     report = refine_model(model_dir, target, images)
-    keep = True if mode == "on" else _explained(model_dir, target, images, report)
+    keep = True if mode == "on" else _explained(before, target, images, report)
     if keep is False:
         shutil.rmtree(target, ignore_errors=True)
         write_record(out, source, report, False, mode, "not explained")
