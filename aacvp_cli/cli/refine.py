@@ -31,7 +31,7 @@ def register(app: typer.Typer) -> None:
         """Bundle-adjust the poses (intrinsics fixed, units kept) into a copy of the project,
         for poses that reproject the sparse points at a pixel or more (SLAM, trackers)."""
         from aacvp_cli.scene.colmap import resolve_project
-        from aacvp_cli.scene.refine import WELL_POSED_ERROR, refine_model
+        from aacvp_cli.scene.refine import REFINE_FROM, refine_model
 
         paths = resolve_project(project, images, model)
         out = Path(out).expanduser() if out is not None else paths.root / "aacvp" / "refined"
@@ -46,7 +46,7 @@ def register(app: typer.Typer) -> None:
             f"{report.error_before:.3f} -> {report.error_after:.3f} px; camera centres moved "
             f"by a median {report.moved_median:.3g} (at most {report.moved_max:.3g}; the "
             f"cameras span {report.extent:.3g}).", highlight=False)
-        if report.error_before < WELL_POSED_ERROR:
+        if report.error_before < REFINE_FROM:
             stdout_console.print(
                 f"[yellow]The poses already reprojected at {report.error_before:.2f} px: "
                 "refining well-posed projects gained nothing where it was measured and can "

@@ -206,6 +206,16 @@ def read_reconstruction(model_dir: Path):
         ) from exc
 
 
+def observations(image) -> tuple[np.ndarray, np.ndarray]:
+    """``(xy, point_ids)`` of a ``pycolmap.Image``'s keypoints that observe a 3D point:
+    (N, 2) float64 COLMAP pixels and (N,) int64 ids."""
+    observed = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
+    if not observed:
+        return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+    return (np.array([o[0] for o in observed], dtype=np.float64),
+            np.array([o[1] for o in observed], dtype=np.int64))
+
+
 def registered_images(rec) -> list:
     """The images of a reconstruction that have a pose, ordered by image id."""
     return sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.image_id)

@@ -27,13 +27,15 @@ import numpy as np
 
 from aacvp_cli.errors import InputError
 from aacvp_cli.io.layout import OutputLayout
-from aacvp_cli.scene.colmap import quiet_pycolmap, read_reconstruction
+from aacvp_cli.scene.colmap import observations, quiet_pycolmap, read_reconstruction
 
 log = logging.getLogger(__name__)
 
-#: Below this reprojection error (px) the poses agree with the images well enough: the network
-#: loses about 4 % of its accurate synthetic pixels at 0.7 px, 17 % at 1.0 px (README "Poses").
-WELL_POSED_ERROR = 1.0
+#: Poses whose images reproject their own sparse points at this many pixels or more (mean)
+#: are worth refining (``--refine-poses auto`` refines them; ``refine-poses`` warns below it):
+#: the network loses about 4 % of its accurate synthetic pixels at 0.7 px, 17 % at 1.0 px
+#: (README "Poses").
+REFINE_FROM = 1.0
 
 
 @dataclass(frozen=True)
@@ -78,16 +80,15 @@ def image_errors(rec) -> dict[int, float]:
     for image_id, image in rec.images.items():
         if not image.has_pose:
             continue
-        observed = [p for p in image.points2D if p.has_point3D()]
-        if not observed:
+        xy, point_ids = observations(image)
+        if not len(xy):
             errors[image_id] = float("nan")
             continue
-        xyz = np.array([rec.points3D[p.point3D_id].xyz for p in observed])
+        xyz = np.array([rec.points3D[i].xyz for i in point_ids])
         pose = image.cam_from_world().matrix()
         cam = xyz @ pose[:, :3].T + pose[:, 3]
         uv = rec.cameras[image.camera_id].img_from_cam(cam)
-        errors[image_id] = float(np.linalg.norm(uv - np.array([p.xy for p in observed]),
-                                                axis=1).mean())
+        errors[image_id] = float(np.linalg.norm(uv - xy, axis=1).mean())
     return errors
 
 
@@ -154,10 +155,6 @@ def refine_model(model_dir: Path, out_dir: Path,
 #: ``aacvp reconstruct --refine-poses`` values: refine where images reproject at
 #: ``REFINE_FROM`` px or more (auto), every pose (on), or never (off).
 POSE_MODES = ("auto", "on", "off")
-
-#: ``--refine-poses auto`` refines the poses of images whose own points reproject at this
-#: many pixels or more (mean).
-REFINE_FROM = WELL_POSED_ERROR
 
 #: ``--refine-poses auto`` keeps a refined pose only where it cuts its image's reprojection
 #: error to this share or less: a pose that is the cause leaves only the keypoint noise (on

@@ -30,18 +30,14 @@ def reprojection_errors(scene: Scene) -> np.ndarray:
     Reads the keypoints from ``scene.model_dir`` (the model actually used: undistorted when
     the project needed it).
     """
-    from aacvp_cli.scene.colmap import read_reconstruction
+    from aacvp_cli.scene.colmap import observations, read_reconstruction
 
     rec = read_reconstruction(scene.model_dir)
     errors = np.full(len(scene.views), np.nan)
     for index, view in enumerate(scene.views):
-        image = rec.images[view.image_id]
-        observed = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
-        if not observed:
-            continue
-        ids = np.array([o[1] for o in observed], dtype=np.int64)
+        xy, ids = observations(rec.images[view.image_id])
         known = np.isin(ids, scene.point_ids)  # points the scene dropped are left out
-        xy = np.array([o[0] for o in observed], dtype=np.float64)[known]
+        xy = xy[known]
         rows = scene.point_index(ids[known])
         if not len(rows):
             continue
