@@ -42,12 +42,13 @@ def texture(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def render_plane(
     K: np.ndarray, cam_from_ref: np.ndarray, normal: np.ndarray, dist: float,
-    height: int, width: int,
+    height: int, width: int, pattern=texture,
 ) -> np.ndarray:
     """(H, W) image of the textured plane ``normal . X = dist`` (reference frame).
 
-    The texture is a function of the reference-frame ``(X, Y)`` of the plane point, so every
-    camera sees the same surface pattern. Pixels whose ray misses the plane are NaN.
+    The texture (``pattern(x, y)``, default ``texture``) is a function of the reference-frame
+    ``(X, Y)`` of the plane point, so every camera sees the same surface pattern. Pixels whose
+    ray misses the plane are NaN.
     """
     ref_from_cam = np.linalg.inv(cam_from_ref)
     ys, xs = np.mgrid[0:height, 0:width] + 0.5
@@ -57,7 +58,7 @@ def render_plane(
     with np.errstate(divide="ignore", invalid="ignore"):
         lam = (dist - normal @ origin) / (normal @ rays)
     points = origin + lam * rays
-    image = texture(points[0], points[1])
+    image = pattern(points[0], points[1])
     image[~(lam > 0)] = np.nan
     return image.reshape(height, width)
 
