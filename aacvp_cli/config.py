@@ -76,7 +76,10 @@ class DepthConfig:
     the coarse planes reach this many of their spacings beyond the far end of the depth range
     (``network.hypotheses.far_end_beyond``; 0: they end at it, as training does unless
     ``aacvp train --far-planes``; 2 from session 19: the training projects chose it,
-    ``benchmarks/results_depth_settings.md``).
+    ``benchmarks/results_depth_settings.md``); photometric: after the finest level, a short
+    NCC search around the depth (``inference.photometric``; on from session 23: the training
+    projects chose it, ``benchmarks/results_depth_settings.md``; the fast preset leaves it
+    off).
     """
 
     coarse_planes: int = 48
@@ -87,6 +90,7 @@ class DepthConfig:
     confidence_mode: str = "finest"
     coarse_window: int = 0
     far_planes: float = 2.0
+    photometric: bool = True
 
     def to_dict(self) -> dict:
         """The fields; ``refine_passes``, ``coarse_window`` and ``far_planes`` only when not 0,
@@ -95,6 +99,8 @@ class DepthConfig:
         for name in ("refine_passes", "coarse_window", "far_planes"):
             if not fields[name]:
                 del fields[name]
+        if not fields["photometric"]:
+            del fields["photometric"]
         return fields
 
     def for_network(self, network: NetworkConfig) -> DepthConfig:
@@ -254,7 +260,8 @@ class InferenceConfig:
 
 #: Named presets of ``--preset``; explicit options override them.
 INFERENCE_PRESETS: dict[str, InferenceConfig] = {
-    "fast": InferenceConfig(max_size=1024, num_src=3, depth=DepthConfig(coarse_planes=32)),
+    "fast": InferenceConfig(max_size=1024, num_src=3,
+                            depth=DepthConfig(coarse_planes=32, photometric=False)),
     "default": InferenceConfig(),
     "quality": InferenceConfig(max_size=2400, num_src=5, precision="fp32"),
 }

@@ -29,6 +29,7 @@ from aacvp_cli.cli.options import (
     NumSrcOpt,
     OutOpt,
     OverwriteOpt,
+    PhotometricOpt,
     PixelIntervalOpt,
     PlanesOpt,
     PrecisionOpt,
@@ -74,13 +75,13 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
                  depth_range: tuple[float, float] | None = None, planes: str | None = None,
                  refine: int | None = None, pixel_interval: float | None = None,
                  coarse_window: int | None = None, far_planes: float | None = None,
-                 **options):
+                 photometric: bool | None = None, **options):
     """The preset's ``InferenceConfig`` with the options of ``depth`` and ``reconstruct`` applied,
     by their parameter names: ``levels`` and ``tile`` (auto or a number), ``max_memory`` (GB),
     ``depth_range`` (MIN MAX), ``planes`` (COARSE,RESIDUAL), ``refine``, ``pixel_interval``,
-    ``coarse_window`` and ``far_planes`` (the plane search) and every other option that was
-    given (not None), named as its config field. Both commands call this, so an option is
-    translated in one place."""
+    ``coarse_window``, ``far_planes`` and ``photometric`` (the search) and every other
+    option that was given (not None), named as its config field. Both commands call this, so
+    an option is translated in one place."""
     from aacvp_cli.config import INFERENCE_PRESETS, check_far_planes
 
     if preset not in INFERENCE_PRESETS:
@@ -108,6 +109,8 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
         search["coarse_window"] = coarse_window
     if far_planes is not None:
         search["far_planes"] = check_far_planes(far_planes)
+    if photometric is not None:
+        search["photometric"] = bool(photometric)
     if search:
         given["depth"] = dataclasses.replace(INFERENCE_PRESETS[preset].depth, **search)
     return dataclasses.replace(INFERENCE_PRESETS[preset], levels=_auto_or_int(levels, "--levels"),
@@ -142,6 +145,7 @@ def depth_command(
     pixel_interval: PixelIntervalOpt = None,
     coarse_window: CoarseWindowOpt = None,
     far_planes: FarPlanesOpt = None,
+    photometric: PhotometricOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
     tile: TileOpt = "auto",
@@ -169,7 +173,8 @@ def depth_command(
                           max_memory=max_memory, precision=precision, device=device,
                           threads=threads, depth_range=depth_range, planes=planes,
                           refine=refine, pixel_interval=pixel_interval,
-                          coarse_window=coarse_window, far_planes=far_planes)
+                          coarse_window=coarse_window, far_planes=far_planes,
+                          photometric=photometric)
     result = depth(project, images, out, refs, config, weights, overwrite,
                    progress=StageBars(echo_failures=len(refs) > 1, transient=True), model=model,
                    refine_poses=refine_poses)
@@ -197,6 +202,7 @@ def reconstruct_command(
     pixel_interval: PixelIntervalOpt = None,
     coarse_window: CoarseWindowOpt = None,
     far_planes: FarPlanesOpt = None,
+    photometric: PhotometricOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
     tile: TileOpt = "auto",
@@ -227,7 +233,8 @@ def reconstruct_command(
                           max_memory=max_memory, precision=precision, device=device,
                           threads=threads, depth_range=depth_range, planes=planes,
                           refine=refine, pixel_interval=pixel_interval,
-                          coarse_window=coarse_window, far_planes=far_planes)
+                          coarse_window=coarse_window, far_planes=far_planes,
+                          photometric=photometric)
     cluster = ray_options(ray, ray_address, workers, cpus_per_worker, gpus_per_worker)
     result = reconstruct(project, out, images, split_refs(refs), config, weights, overwrite,
                          fuse_cloud=not no_fuse, cluster=cluster,

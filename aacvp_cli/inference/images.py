@@ -54,3 +54,8 @@ def load_processed_image(view: View, size: ProcessedGrid) -> np.ndarray:
         interpolation = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
         rgb = cv2.resize(rgb, (size.width, size.height), interpolation=interpolation)
     return rgb.astype(np.float32) / 255.0
+
+
+def grey_levels(image: np.ndarray) -> np.ndarray:
+    """``(h, w)`` float32 grey levels in [0, 1] of an ``(h, w, 3)`` RGB image in [0, 1]."""
+    return cv2.cvtColor(np.ascontiguousarray(image, dtype=np.float32), cv2.COLOR_RGB2GRAY)

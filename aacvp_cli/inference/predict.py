@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from aacvp_cli.config import DepthConfig
+from aacvp_cli.inference.photometric import photometric_refine
 from aacvp_cli.inference.tiling import Tile, choose_tile, plan_tiles
 from aacvp_cli.network.hypotheses import (
     coarse_planes,
@@ -48,7 +49,8 @@ class ViewInput:
 
     features: pyramid features, finest first (see the module docstring); K: (3, 3) of the
     processed image; cam_from_world: (4, 4) float64 numpy; height, width: processed size
-    (unpadded).
+    (unpadded); grey: (height, width) float32 grey levels in [0, 1] of the processed image,
+    which the photometric refinement needs (``DepthConfig.photometric``).
     """
 
     features: list[torch.Tensor]
@@ -56,6 +58,7 @@ class ViewInput:
     cam_from_world: np.ndarray
     height: int
     width: int
+    grey: torch.Tensor | None = None
 
 
 @dataclass
@@ -81,6 +84,7 @@ class DepthPrediction:
     depth: np.ndarray
     confidence: np.ndarray
     levels: list[LevelTiming] = field(default_factory=list)
+    photometric_seconds: float | None = None  # the photometric refinement's, when it ran
 
 
 def _tensor(array: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -170,7 +174,8 @@ def predict_depth(
     ``budget_bytes`` bounds every level's cost volume (levels above it are tiled); an explicit
     ``tile`` tiles every level larger than it. Depths outside the range (its far end moved
     by ``cfg.far_planes``) by more than ``RANGE_SLACK`` and non-finite ones become 0, with
-    confidence 0.
+    confidence 0. With ``cfg.photometric`` and a grey image in every view (the runner gives
+    them), the finest depth is refined photometrically (``inference.photometric``).
     """
     cfg = (cfg or DepthConfig()).for_network(model.config)
     device = ref.features[0].device
@@ -200,9 +205,28 @@ def predict_depth(
     confidence = combine_confidence(outputs, cfg.confidence_mode)
     depth = outputs[0].depth[0, : ref.height, : ref.width]
     confidence = confidence[0, : ref.height, : ref.width]
+    photometric_seconds = None
+    if cfg.photometric and ref.grey is not None and all(s.grey is not None for s in sources):
+        start = time.perf_counter()
+        depth = refine_photometrically(depth, ref, sources)
+        photometric_seconds = time.perf_counter() - start
     depth_np, conf_np = clean_depth(depth.float().cpu().numpy(),
                                     confidence.float().cpu().numpy(), depth_range)
-    return DepthPrediction(depth_np, conf_np, timings)
+    return DepthPrediction(depth_np, conf_np, timings, photometric_seconds)
+
+
+def refine_photometrically(depth: torch.Tensor, ref: ViewInput,
+                           sources: list[ViewInput]) -> torch.Tensor:
+    """``inference.photometric.photometric_refine`` of the finest depth (H, W) with the grey
+    images of ``ref`` and ``sources`` (every view must have one)."""
+    device = depth.device
+    inverse = np.linalg.inv(ref.cam_from_world)
+    refined, _ = photometric_refine(
+        depth, ref.grey.to(device), [s.grey.to(device) for s in sources],
+        torch.as_tensor(ref.K, device=device),
+        [torch.as_tensor(s.K, device=device) for s in sources],
+        [torch.as_tensor(s.cam_from_world @ inverse, device=device) for s in sources])
+    return refined
 
 
 def clean_depth(depth: np.ndarray, confidence: np.ndarray, depth_range: tuple[float, float],

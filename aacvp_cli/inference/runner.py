@@ -29,7 +29,7 @@ from aacvp_cli.inference.engine import (
     memory_budget_gb,
     release_memory,
 )
-from aacvp_cli.inference.images import load_processed_image
+from aacvp_cli.inference.images import grey_levels, load_processed_image
 from aacvp_cli.inference.outputs import (
     RunRecord,
     copy_outputs,
@@ -115,9 +115,14 @@ class DepthRunner:
 
     # ----------------------------------------------------------------- features
     def _compute_features(self, index: int) -> list[torch.Tensor]:
+        """The image's pyramid features, finest first, then (with the photometric refinement)
+        its (h, w) grey image: what the cache holds per image."""
         view = self.ctx.scene.views[index]
         image = load_processed_image(view, self.sizes[index])
-        return image_features(self.ctx.model, image, self.ctx.levels, self.ctx.device)
+        features = image_features(self.ctx.model, image, self.ctx.levels, self.ctx.device)
+        if self.ctx.config.depth.photometric:
+            features.append(torch.from_numpy(grey_levels(image)))
+        return features
 
     def _view_input(self, index: int, keep: list[int]) -> ViewInput:
         if index in self.bad_images:
@@ -128,7 +133,10 @@ class DepthRunner:
             self.bad_images[index] = str(exc)
             raise
         size, view = self.sizes[index], self.ctx.scene.views[index]
-        return ViewInput(features, size.K, view.cam_from_world, size.height, size.width)
+        grey = features[-1] if self.ctx.config.depth.photometric else None
+        if grey is not None:
+            features = features[:-1]
+        return ViewInput(features, size.K, view.cam_from_world, size.height, size.width, grey)
 
     def _inputs(self, ref: int, sources: list[int]) -> tuple[ViewInput, list[ViewInput]]:
         keep = [ref, *sources]
@@ -200,7 +208,9 @@ class DepthRunner:
                 "sources": len(src_inputs),
                 "paths": [str(p.relative_to(self.ctx.layout.root)) for p in paths],
                 "valid_fraction": round(float(np.mean(prediction.depth > 0)), 4),
-                "levels": [t.to_dict() for t in prediction.levels]}
+                "levels": [t.to_dict() for t in prediction.levels],
+                **({} if prediction.photometric_seconds is None else
+                   {"photometric_seconds": round(prediction.photometric_seconds, 4)})}
 
     def _skippable(self, entry: ReferenceEntry, overwrite: bool) -> bool:
         return not overwrite and already_done(self.ctx, entry)

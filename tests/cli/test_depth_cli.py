@@ -6,6 +6,7 @@ A copy of ``sample_data/synthetic_room`` and a random-init checkpoint (the ``pro
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import sys
 import pytest
 import torch
 
+from aacvp_cli.config import DepthConfig
 from tests.cli.helpers import assert_input_error, run
 from tests.inference.helpers import interrupt_second_reference
 
@@ -48,6 +50,24 @@ def test_the_plane_search_options_reach_the_depth_search_and_the_record(
     depth = json.loads((project / "aacvp" / "run.json").read_text())["config"]["depth"]
     assert (depth["refine_passes"], depth["pixel_interval"]) == (1, 0.5)
     assert (depth["coarse_window"], depth["far_planes"]) == (2, 1.5)
+
+
+def test_the_photometric_refinement_reaches_the_depth_and_remakes_the_maps(project, weights):
+    args = ["depth", project, "--ref", "1", "--weights", weights, *FAST]
+    assert run(*args, "--no-photometric").exit_code == 0
+    plain = (project / "aacvp" / "depth" / "0000.jpg.pfm").read_bytes()
+    record = json.loads((project / "aacvp" / "run.json").read_text())["config"]["depth"]
+    assert record["photometric"] is False
+    off = dataclasses.replace(DepthConfig(), photometric=False).to_dict()
+    assert "photometric" not in off  # the hash of the runs made before it existed
+    result = run(*args)  # photometric by default
+    assert result.exit_code == 0, result.output
+    assert "1 done" in result.stderr  # a new configuration: remade, not skipped
+    record = json.loads((project / "aacvp" / "run.json").read_text())["config"]["depth"]
+    assert record["photometric"] is True
+    done = json.loads((project / "aacvp" / "run.json").read_text())["references"]["0000.jpg"]
+    assert done["photometric_seconds"] > 0
+    assert (project / "aacvp" / "depth" / "0000.jpg.pfm").read_bytes() != plain
 
 
 def test_reconstruct_reports_a_corrupt_image_and_finishes_the_others(project, weights):
