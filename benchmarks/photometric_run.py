@@ -2,8 +2,9 @@
 
 Run: ``python benchmarks/photometric_run.py PROJECT RUN OUT [--half 6 --step-px 0.5 ...]``.
 Copies ``RUN`` (its depth maps, views.json, run.json, confidence) to ``OUT`` with every depth
-map refined, and prints the share of pixels refined and the seconds per view, so that
-``aacvp eval depth OUT GT`` or ``aacvp eval sparse PROJECT OUT`` score it beside ``RUN``.
+map refined as the depth stage does (not those of images whose poses reproject at 1 px or
+more), and prints the share of pixels refined and the seconds per view, so that ``aacvp
+eval depth OUT GT`` or ``aacvp eval sparse PROJECT OUT`` score it beside ``RUN``.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import torch
 
 from aacvp_cli.inference.images import grey_levels, load_processed_image
 from aacvp_cli.inference.photometric import PhotometricConfig, photometric_refine
+from aacvp_cli.inference.runner import loose_poses
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm, write_pfm
 from aacvp_cli.io.views_json import read_views_json
@@ -47,10 +49,14 @@ def main() -> None:
     index = {v.image_id: v for v in scene.views}
     layout = OutputLayout(args.out)
     entries = read_views_json(layout.views_json).references
-    shares, seconds = [], []
+    loose = {scene.views[i].image_id for i in loose_poses(scene)}  # as the runner leaves out
+    shares, seconds, skipped = [], [], 0
     for entry in entries:
         path = layout.depth(entry.name)
         if not path.is_file() or entry.processed is None:
+            continue
+        if entry.image_id in loose:
+            skipped += 1
             continue
         start = time.perf_counter()
         grid = entry.processed
@@ -72,7 +78,8 @@ def main() -> None:
         seconds.append(time.perf_counter() - start)
         shares.append(float(keep.float().mean()))
     print(f"{len(shares)} maps, refined share {np.mean(shares):.3f}, "
-          f"{np.mean(seconds):.2f} s per view ({cfg})")
+          f"{np.mean(seconds):.2f} s per view, {skipped} left as they were (their poses "
+          f"reproject at 1 px or more) ({cfg})")
 
 
 def _scaled(view, grid):

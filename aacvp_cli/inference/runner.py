@@ -11,6 +11,7 @@ propagates after the finished outputs and ``run.json`` are on disk, so a rerun r
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -112,6 +113,7 @@ class DepthRunner:
         self.sizes: dict[int, ProcessedGrid] = {}
         self.bad_images: dict[int, str] = {}
         self.index_of = {v.image_id: i for i, v in enumerate(ctx.scene.views)}
+        self.loose_poses = loose_poses(ctx.scene) if ctx.config.depth.photometric else {}
 
     # ----------------------------------------------------------------- features
     def _compute_features(self, index: int) -> list[torch.Tensor]:
@@ -176,12 +178,16 @@ class DepthRunner:
     def _predict(self, entry: ReferenceEntry, ref: ViewInput,
                  sources: list[ViewInput]) -> DepthPrediction:
         """``predict_depth``; out of memory: half the tile budget (kept for the references
-        after it), up to ``OOM_RETRIES`` times."""
+        after it), up to ``OOM_RETRIES`` times. A reference in ``loose_poses`` gets the
+        network's depth without the photometric refinement."""
+        search = self.ctx.config.depth
+        if self.index_of[entry.image_id] in self.loose_poses:
+            search = dataclasses.replace(search, photometric=False)
         for attempt in range(OOM_RETRIES + 1):
             try:
                 with torch.inference_mode():
                     return predict_depth(self.ctx.model, ref, sources, entry.depth_range,
-                                         self.ctx.levels, self.ctx.config.depth,
+                                         self.ctx.levels, search,
                                          self.volume_budget, self.tile)
             except (RuntimeError, MemoryError) as exc:
                 if not is_out_of_memory(exc) or attempt == OOM_RETRIES:
@@ -210,7 +216,9 @@ class DepthRunner:
                 "valid_fraction": round(float(np.mean(prediction.depth > 0)), 4),
                 "levels": [t.to_dict() for t in prediction.levels],
                 **({} if prediction.photometric_seconds is None else
-                   {"photometric_seconds": round(prediction.photometric_seconds, 4)})}
+                   {"photometric_seconds": round(prediction.photometric_seconds, 4)}),
+                **({"photometric_skipped_px": round(self.loose_poses[index], 3)}
+                   if index in self.loose_poses else {})}
 
     def _skippable(self, entry: ReferenceEntry, overwrite: bool) -> bool:
         return not overwrite and already_done(self.ctx, entry)
@@ -258,6 +266,20 @@ class DepthRunner:
         summary.seconds[entry.name] = info["seconds"]
         summary.written.extend(self.ctx.layout.root / p for p in info["paths"])
         self.on_progress(ProgressEvent("done", entry.name, seconds=info["seconds"]))
+
+
+def loose_poses(scene: Scene) -> dict[int, float]:
+    """``{view index: mean reprojection error (px)}`` of the views whose own sparse points
+    reproject at ``scene.refine.REFINE_FROM`` px or more: the photometric refinement trusts
+    the poses, and with a pulling pose it moves the depth away from the points (a block of 10
+    pavilion_chair cameras turned by 1.3-3.1 px: 0.297 -> 0.277 within 1 %; exact poses
+    0.789 -> 0.797), so those references keep the network's depth."""
+    from aacvp_cli.scene.refine import REFINE_FROM
+    from aacvp_cli.scene.registration import reprojection_errors
+
+    errors = reprojection_errors(scene)
+    with np.errstate(invalid="ignore"):
+        return {int(i): float(errors[i]) for i in np.flatnonzero(errors >= REFINE_FROM)}
 
 
 def already_done(ctx: RunContext, entry: ReferenceEntry) -> bool:

@@ -89,3 +89,17 @@ def test_depth_refines_in_a_new_run_folder_and_follows_an_existing_one(turned, w
 def test_an_unknown_refine_poses_value_is_one_sentence(turned, weights):
     assert_input_error(run("reconstruct", turned, "--weights", weights, "--refine-poses",
                            "sometimes", *FAST), "--refine-poses")
+
+
+def test_a_reference_whose_pose_pulls_keeps_the_network_depth(tmp_path, weights):
+    """The photometric refinement trusts the poses: with ``--refine-poses off`` a turned
+    camera (image id 2) gets the network's depth, the others the refined one."""
+    project = turned_project(tmp_path / "project", SAMPLE, pixels=4.0, images=[2])
+    result = run("reconstruct", project, "--weights", weights, "--no-fuse",
+                 "--refine-poses", "off", *FAST)
+    assert result.exit_code == 0, result.output
+    done = _record(project)["references"]
+    assert done["0001.jpg"]["photometric_skipped_px"] >= 1.0
+    assert "photometric_seconds" not in done["0001.jpg"]
+    assert done["0000.jpg"]["photometric_seconds"] > 0
+    assert "photometric_skipped_px" not in done["0000.jpg"]
