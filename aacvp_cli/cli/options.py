@@ -65,65 +65,7 @@ CoarseWindowOpt = Annotated[int | None, typer.Option(
 FarPlanesOpt = Annotated[float | None, typer.Option(
     "--far-planes", help="Let the coarse planes reach this many plane spacings beyond the far "
     "end of each depth range (at most 5x it; default 2; 0: they end there).")]
-PhotometricOpt = Annotated[float, typer.Option(
-    "--photometric", min=0.0, help="Weight of the photometric loss (SSIM + L1 of the warped "
-    "sources, with edge-aware smoothness) on real images; 0: their sparse points only.")]
-PlanesOpt = Annotated[str | None, typer.Option(
-    "--planes", metavar="COARSE,RESIDUAL", help="Depth hypotheses of the coarsest level and of "
-    "every finer one (default 48,8; fewer is faster, see the README's speed section).")]
-RefineOpt = Annotated[int | None, typer.Option(
-    "--refine", help="Extra residual passes at the finest level, each around the "
-    "previous pass's depth (default 0).")]
-PixelIntervalOpt = Annotated[float | None, typer.Option(
-    "--pixel-interval", help="Spacing of the residual planes in pixels of epipolar "
-    "motion (default 1, as trained).")]
-CoarseWindowOpt = Annotated[int | None, typer.Option(
-    "--coarse-window", help="Read the coarsest level's depth over this many planes either side "
-    "of its most probable one (default 0: the expectation over all planes, as the paper).")]
-FarPlanesOpt = Annotated[float | None, typer.Option(
-    "--far-planes", help="Let the coarse planes reach this many plane spacings beyond the far "
-    "end of each depth range (at most 5x it; default 2; 0: they end there).")]
-PhotometricOpt = Annotated[float, typer.Option(
-    "--photometric", min=0.0, help="Weight of the photometric loss (SSIM + L1 of the warped "
-    "sources, with edge-aware smoothness) on real images; 0: their sparse points only.")]
-PlanesOpt = Annotated[str | None, typer.Option(
-    "--planes", metavar="COARSE,RESIDUAL", help="Depth hypotheses of the coarsest level and of "
-    "every finer one (default 48,8; fewer is faster, see the README's speed section).")]
-RefineOpt = Annotated[int | None, typer.Option(
-    "--refine", help="Extra residual passes at the finest level, each around the "
-    "previous pass's depth (default 0).")]
-PixelIntervalOpt = Annotated[float | None, typer.Option(
-    "--pixel-interval", help="Spacing of the residual planes in pixels of epipolar "
-    "motion (default 1, as trained).")]
-CoarseWindowOpt = Annotated[int | None, typer.Option(
-    "--coarse-window", help="Read the coarsest level's depth over this many planes either side "
-    "of its most probable one (default 0: the expectation over all planes, as the paper).")]
-FarPlanesOpt = Annotated[float | None, typer.Option(
-    "--far-planes", help="Let the coarse planes reach this many plane spacings beyond the far "
-    "end of each depth range (at most 5x it; default 2; 0: they end there).")]
-PhotometricOpt = Annotated[float, typer.Option(
-    "--photometric", min=0.0, help="Weight of the photometric loss (SSIM + L1 of the warped "
-    "sources, with edge-aware smoothness) on real images; 0: their sparse points only.")]
-PlanesOpt = Annotated[str | None, typer.Option(
-    "--planes", metavar="COARSE,RESIDUAL", help="Depth hypotheses of the coarsest level and of "
-    "every finer one (default 48,8; fewer is faster, see the README's speed section).")]
-RefineOpt = Annotated[int | None, typer.Option(
-    "--refine", help="Extra residual passes at the finest level, each around the "
-    "previous pass's depth (default 0).")]
-PixelIntervalOpt = Annotated[float | None, typer.Option(
-    "--pixel-interval", help="Spacing of the residual planes in pixels of epipolar "
-    "motion (default 1, as trained).")]
-CoarseWindowOpt = Annotated[int | None, typer.Option(
-    "--coarse-window", help="Read the coarsest level's depth over this many planes either side "
-    "of its most probable one (default 0: the expectation over all planes, as the paper).")]
-FarPlanesOpt = Annotated[float | None, typer.Option(
-    "--far-planes", help="Let the coarse planes reach this many plane spacings beyond the far "
-    "end of each depth range (at most 5x it; default 2; 0: they end there).")]
-UpsampleOpt = Annotated[str | None, typer.Option(
-    "--upsample", help="How each level's depth is carried to the next finer one: bilinear (the "
-    "paper's) or edges (at depth edges, the depth of the side whose features match).",
-    show_default=False)]
-PhotometricOpt = Annotated[bool | None, typer.Option(
+PhotometricRefineOpt = Annotated[bool | None, typer.Option(
     "--photometric/--no-photometric", help="After the network, move each depth to where the "
     "reference and its two best sources match best (NCC over 11 x 11 pixels, within 3 pixels "
     "of epipolar motion), where the match is clear (default on; off in the fast preset).",

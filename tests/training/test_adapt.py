@@ -92,6 +92,15 @@ def test_too_few_points_to_hold_out_is_an_input_error(project, weights, tmp_path
                        "larger --held-out (about")
 
 
+def test_adapt_takes_a_photometric_weight_not_the_depth_stage_switch(project, weights,
+                                                                      tmp_path):
+    """``adapt --photometric W`` is the loss weight; the depth stage's ``--photometric`` is a
+    switch of another command and must not replace it (they share cli/options.py)."""
+    result = run("adapt", str(project), "--weights", str(weights), "--minutes", "0.01",
+                 "--photometric", "0.5", "--held-out", "0.05", "--out", str(tmp_path / "run"))
+    assert_input_error(result, "too few to hold out")
+
+
 def test_an_interrupted_adaptation_resumes_where_it_stopped(project, weights, tmp_path):
     out = tmp_path / "run"
 
