@@ -93,14 +93,13 @@ class DepthConfig:
     photometric: bool = True
 
     def to_dict(self) -> dict:
-        """The fields; ``refine_passes``, ``coarse_window`` and ``far_planes`` only when not 0,
-        so that the runs made before they existed (all three 0) keep their config hash."""
+        """The fields; ``refine_passes``, ``coarse_window``, ``far_planes`` and ``photometric``
+        only when not 0 (False), so that the runs made before they existed keep their config
+        hash."""
         fields = asdict(self)
-        for name in ("refine_passes", "coarse_window", "far_planes"):
+        for name in ("refine_passes", "coarse_window", "far_planes", "photometric"):
             if not fields[name]:
                 del fields[name]
-        if not fields["photometric"]:
-            del fields["photometric"]
         return fields
 
     def for_network(self, network: NetworkConfig) -> DepthConfig:

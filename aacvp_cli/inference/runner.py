@@ -12,6 +12,7 @@ propagates after the finished outputs and ``run.json`` are on disk, so a rerun r
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from collections.abc import Callable
@@ -113,7 +114,13 @@ class DepthRunner:
         self.sizes: dict[int, ProcessedGrid] = {}
         self.bad_images: dict[int, str] = {}
         self.index_of = {v.image_id: i for i, v in enumerate(ctx.scene.views)}
-        self.loose_poses = loose_poses(ctx.scene) if ctx.config.depth.photometric else {}
+
+    @functools.cached_property
+    def loose_poses(self) -> dict[int, float]:
+        """:func:`loose_poses` of the scene, read when the first reference is computed (a
+        resumed run whose maps are all done never reads the model for it); empty without
+        the photometric refinement."""
+        return loose_poses(self.ctx.scene) if self.ctx.config.depth.photometric else {}
 
     # ----------------------------------------------------------------- features
     def _compute_features(self, index: int) -> list[torch.Tensor]:
