@@ -69,7 +69,11 @@ class DepthConfig:
     depth (0: the paper's one pass per level);
     inverse_depth: coarse planes uniform in 1/depth (None: as the network was trained, see
     ``NetworkConfig.coarse_spacing``); confidence_mode: ``finest`` (mass near
-    the expected depth at the finest level) or ``product`` (times the upsampled coarser ones);
+    the expected depth at the finest level), ``product`` (times the upsampled coarser ones) or
+    ``photometric`` (``finest`` times ``(1 + s) / 2``, ``s`` the NCC score of the final depth
+    in ``inference.photometric``; the default from session 24: it ranks the errors of the
+    held-out synthetic views far better, ``benchmarks/results_confidence.md``; ``finest``
+    where the photometric step is off);
     coarse_window: at inference, the coarsest level's depth is the expectation over the planes
     within this many of its most probable one (``network.model.mode_expectation``; 0: over all
     planes, the paper's soft argmax, which training always uses); far_planes: at inference,
@@ -87,7 +91,7 @@ class DepthConfig:
     pixel_interval: float = 1.0
     refine_passes: int = 0
     inverse_depth: bool | None = None
-    confidence_mode: str = "finest"
+    confidence_mode: str = "photometric"
     coarse_window: int = 0
     far_planes: float = 2.0
     photometric: bool = True
@@ -95,8 +99,10 @@ class DepthConfig:
     def to_dict(self) -> dict:
         """The fields; ``refine_passes``, ``coarse_window``, ``far_planes`` and ``photometric``
         only when not 0 (False), so that the runs made before they existed keep their config
-        hash."""
+        hash; without the photometric step the ``photometric`` confidence is ``finest``'s."""
         fields = asdict(self)
+        if fields["confidence_mode"] == "photometric" and not self.photometric:
+            fields["confidence_mode"] = "finest"
         for name in ("refine_passes", "coarse_window", "far_planes", "photometric"):
             if not fields[name]:
                 del fields[name]

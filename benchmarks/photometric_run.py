@@ -3,8 +3,10 @@
 Run: ``python benchmarks/photometric_run.py PROJECT RUN OUT [--half 6 --step-px 0.5 ...]``.
 Copies ``RUN`` (its depth maps, views.json, run.json, confidence) to ``OUT`` with every depth
 map refined as the depth stage does (not those of images whose poses reproject at 1 px or
-more), and prints the share of pixels refined and the seconds per view, so that ``aacvp
-eval depth OUT GT`` or ``aacvp eval sparse PROJECT OUT`` score it beside ``RUN``.
+more) and, unless ``--network-confidence``, every confidence map times ``(1 + score) / 2`` as
+the depth stage's default ``photometric`` confidence makes it (from a run whose confidence is
+the finest level's), and prints the share of pixels refined and the seconds per view, so that
+``aacvp eval depth OUT GT`` or ``aacvp eval sparse PROJECT OUT`` score it beside ``RUN``.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 import torch
 
 from aacvp_cli.inference.images import grey_levels, load_processed_image
-from aacvp_cli.inference.photometric import PhotometricConfig, photometric_refine
+from aacvp_cli.inference.photometric import PhotometricConfig, match_score, photometric_refine
 from aacvp_cli.inference.runner import loose_poses
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm, write_pfm
@@ -38,6 +40,8 @@ def main() -> None:
     parser.add_argument("out", type=Path)
     for name, value in vars(PhotometricConfig()).items():
         parser.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)
+    parser.add_argument("--network-confidence", action="store_true",
+                        help="leave the confidence maps as they are")
     args = parser.parse_args()
     cfg = PhotometricConfig(**{k: getattr(args, k) for k in vars(PhotometricConfig())})
     torch.set_num_threads(2)
@@ -55,9 +59,6 @@ def main() -> None:
         path = layout.depth(entry.name)
         if not path.is_file() or entry.processed is None:
             continue
-        if entry.image_id in loose:
-            skipped += 1
-            continue
         start = time.perf_counter()
         grid = entry.processed
         depth = read_pfm(path)
@@ -69,17 +70,27 @@ def main() -> None:
             src_grids.append(other.processed if other is not None and other.processed
                              else _scaled(view, grid))
         inverse = np.linalg.inv(ref_view.cam_from_world)
-        refined, keep = photometric_refine(
-            torch.from_numpy(depth), grey(ref_view, grid),
-            [grey(v, g) for v, g in zip(srcs, src_grids, strict=True)],
-            torch.from_numpy(grid.K), [torch.from_numpy(g.K) for g in src_grids],
-            [torch.from_numpy(v.cam_from_world @ inverse) for v in srcs], cfg)
-        write_pfm(path, refined.numpy().astype(np.float32))
+        inputs = (torch.from_numpy(depth), grey(ref_view, grid),
+                  [grey(v, g) for v, g in zip(srcs, src_grids, strict=True)],
+                  torch.from_numpy(grid.K), [torch.from_numpy(g.K) for g in src_grids],
+                  [torch.from_numpy(v.cam_from_world @ inverse) for v in srcs], cfg)
+        if entry.image_id in loose:
+            skipped += 1
+            score = match_score(*inputs)
+        else:
+            refined, keep, score = photometric_refine(*inputs)
+            write_pfm(path, refined.numpy().astype(np.float32))
+            shares.append(float(keep.float().mean()))
+        if not args.network_confidence:
+            conf_path = layout.confidence(entry.name)
+            conf = read_pfm(conf_path) * (1.0 + score.numpy()) / 2.0
+            write_pfm(conf_path, np.where(depth > 0, conf, 0.0).astype(np.float32))
+        if entry.image_id in loose:
+            continue
         seconds.append(time.perf_counter() - start)
-        shares.append(float(keep.float().mean()))
     print(f"{len(shares)} maps, refined share {np.mean(shares):.3f}, "
-          f"{np.mean(seconds):.2f} s per view, {skipped} left as they were (their poses "
-          f"reproject at 1 px or more) ({cfg})")
+          f"{np.mean(seconds):.2f} s per view, {skipped} not refined, only scored (their "
+          f"poses reproject at 1 px or more) ({cfg})")
 
 
 def _scaled(view, grid):

@@ -9,7 +9,9 @@ depth is the mean of its best ``top_k`` sources (occluding sources do not vote).
 the best depth, refined between planes by a parabola, only where the match is clear: its score
 at least ``min_score``, the reference window textured, and the best depth not at the end of the
 search (the network was further off than the search reaches). Elsewhere the network's depth
-stays.
+stays. The score of the depth each pixel ends with is returned as well: the depth stage
+makes its confidence from it (``DepthConfig.confidence_mode`` ``photometric``), and with
+``half = 0`` (:func:`match_score`) it is all that is computed.
 
 Shapes: depth, reference grey (H, W); source grey S x (Hs, Ws); K (3, 3); src_from_ref S x
 (4, 4). Convention: COLMAP pixels, pixel centres at ``x + 0.5``; ``grid_sample`` with
@@ -18,7 +20,8 @@ Shapes: depth, reference grey (H, W); source grey S x (Hs, Ws); K (3, 3); src_fr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -82,12 +85,22 @@ def ncc(ref: torch.Tensor, ref_mean: torch.Tensor, ref_var: torch.Tensor,
 BAND_PIXELS = 1 << 20
 
 
+class PhotometricResult(NamedTuple):
+    """depth: (H, W) the refined depth; refined: (H, W) bool, where it replaced the input;
+    score: (H, W) in [-1, 1], the score of ``depth`` there (the best of the search where
+    refined, else the input depth's; -1 where there is no depth)."""
+
+    depth: torch.Tensor
+    refined: torch.Tensor
+    score: torch.Tensor
+
+
 def photometric_refine(depth: torch.Tensor, ref_grey: torch.Tensor, src_greys: list[torch.Tensor],
                        K_ref: torch.Tensor, K_srcs: list[torch.Tensor],
                        src_from_ref: list[torch.Tensor],
                        cfg: PhotometricConfig | None = None,
-                       band_pixels: int = BAND_PIXELS) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(refined depth (H, W), refined mask (H, W) bool)``; see the module docstring.
+                       band_pixels: int = BAND_PIXELS) -> PhotometricResult:
+    """The refined depth, where it was refined and its score; see the module docstring.
 
     Pixels without depth (0) stay 0 and are never refined. Images above ``band_pixels`` are
     refined in bands of rows, each with the rows its windows need: the result is the same.
@@ -97,21 +110,31 @@ def photometric_refine(depth: torch.Tensor, ref_grey: torch.Tensor, src_greys: l
     height, width = depth.shape
     halo = cfg.window // 2
     rows = max(1, band_pixels // max(width, 1))
-    refined, kept = torch.empty_like(depth), torch.zeros_like(depth, dtype=torch.bool)
+    out = PhotometricResult(torch.empty_like(depth), torch.zeros_like(depth, dtype=torch.bool),
+                            torch.empty_like(depth))
     for top in range(0, height, rows):
         bottom = min(height, top + rows)
         lo, hi = max(0, top - halo), min(height, bottom + halo)
-        band, band_kept = _refine_band(depth[lo:hi], ref_grey[lo:hi].float(), src_greys,
-                                       K_ref, K_srcs, src_from_ref, cfg, lo)
-        refined[top:bottom] = band[top - lo: bottom - lo]
-        kept[top:bottom] = band_kept[top - lo: bottom - lo]
-    return refined, kept
+        band = _refine_band(depth[lo:hi], ref_grey[lo:hi].float(), src_greys, K_ref, K_srcs,
+                            src_from_ref, cfg, lo)
+        for whole, part in zip(out, band, strict=True):
+            whole[top:bottom] = part[top - lo: bottom - lo]
+    return out
+
+
+def match_score(depth: torch.Tensor, ref_grey: torch.Tensor, src_greys: list[torch.Tensor],
+                K_ref: torch.Tensor, K_srcs: list[torch.Tensor], src_from_ref: list[torch.Tensor],
+                cfg: PhotometricConfig | None = None) -> torch.Tensor:
+    """(H, W) the score of ``depth`` itself (:func:`photometric_refine`'s, no search)."""
+    cfg = replace(cfg or PhotometricConfig(), half=0)
+    return photometric_refine(depth, ref_grey, src_greys, K_ref, K_srcs, src_from_ref,
+                              cfg).score
 
 
 def _refine_band(depth: torch.Tensor, ref: torch.Tensor, src_greys: list[torch.Tensor],
                  K_ref: torch.Tensor, K_srcs: list[torch.Tensor],
                  src_from_ref: list[torch.Tensor], cfg: PhotometricConfig,
-                 top: int) -> tuple[torch.Tensor, torch.Tensor]:
+                 top: int) -> PhotometricResult:
     """:func:`photometric_refine` of the rows from ``top`` on (``depth``, ``ref``: (h, W))."""
     height, width = depth.shape
     k_ref = K_ref.float()[None]
@@ -149,5 +172,7 @@ def _refine_band(depth: torch.Tensor, ref: torch.Tensor, src_greys: list[torch.T
     refined_depth = depth + ((best - cfg.half).float() + shift) * step
     keep = (inner & (best_score >= cfg.min_score) & (ref_var.sqrt() >= cfg.min_std)
             & (depth > 0) & (refined_depth > 0))
-    return torch.where(keep, refined_depth, depth), keep
+    final_score = torch.where(keep, best_score, scores[cfg.half])
+    final_score = torch.where(depth > 0, final_score, torch.full_like(final_score, -1.0))
+    return PhotometricResult(torch.where(keep, refined_depth, depth), keep, final_score)
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from aacvp_cli.config import DepthConfig
-from aacvp_cli.inference.photometric import photometric_refine
+from aacvp_cli.inference.photometric import match_score, photometric_refine
 from aacvp_cli.inference.tiling import Tile, choose_tile, plan_tiles
 from aacvp_cli.network.hypotheses import (
     coarse_planes,
@@ -168,6 +168,7 @@ def predict_depth(
     cfg: DepthConfig | None = None,
     budget_bytes: int = 1 << 30,
     tile: int | None = None,
+    refine: bool = True,
 ) -> DepthPrediction:
     """Depth and confidence of ``ref`` from ``sources`` (run under ``torch.inference_mode``).
 
@@ -175,7 +176,10 @@ def predict_depth(
     ``tile`` tiles every level larger than it. Depths outside the range (its far end moved
     by ``cfg.far_planes``) by more than ``RANGE_SLACK`` and non-finite ones become 0, with
     confidence 0. With ``cfg.photometric`` and a grey image in every view (the runner gives
-    them), the finest depth is refined photometrically (``inference.photometric``).
+    them), the finest depth is refined photometrically (``inference.photometric``; with
+    ``refine`` False it is only scored, for a reference whose pose the refinement should not
+    trust) and, with ``cfg.confidence_mode`` ``photometric``, the confidence is the finest
+    level's times ``(1 + score) / 2``.
     """
     cfg = (cfg or DepthConfig()).for_network(model.config)
     device = ref.features[0].device
@@ -208,25 +212,30 @@ def predict_depth(
     photometric_seconds = None
     if cfg.photometric and ref.grey is not None and all(s.grey is not None for s in sources):
         start = time.perf_counter()
-        depth = refine_photometrically(depth, ref, sources)
+        depth, score = refine_photometrically(depth, ref, sources, refine)
+        if cfg.confidence_mode == "photometric":
+            confidence = confidence * (1.0 + score.to(confidence.dtype)) / 2.0
         photometric_seconds = time.perf_counter() - start
     depth_np, conf_np = clean_depth(depth.float().cpu().numpy(),
                                     confidence.float().cpu().numpy(), depth_range)
     return DepthPrediction(depth_np, conf_np, timings, photometric_seconds)
 
 
-def refine_photometrically(depth: torch.Tensor, ref: ViewInput,
-                           sources: list[ViewInput]) -> torch.Tensor:
-    """``inference.photometric.photometric_refine`` of the finest depth (H, W) with the grey
-    images of ``ref`` and ``sources`` (every view must have one)."""
+def refine_photometrically(depth: torch.Tensor, ref: ViewInput, sources: list[ViewInput],
+                           refine: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(depth, score)`` (H, W): ``inference.photometric.photometric_refine`` of the finest
+    depth with the grey images of ``ref`` and ``sources`` (every view must have one), or with
+    ``refine`` False the depth as it is and its ``match_score``."""
     device = depth.device
     inverse = np.linalg.inv(ref.cam_from_world)
-    refined, _ = photometric_refine(
-        depth, ref.grey.to(device), [s.grey.to(device) for s in sources],
-        torch.as_tensor(ref.K, device=device),
-        [torch.as_tensor(s.K, device=device) for s in sources],
-        [torch.as_tensor(s.cam_from_world @ inverse, device=device) for s in sources])
-    return refined
+    args = (depth, ref.grey.to(device), [s.grey.to(device) for s in sources],
+            torch.as_tensor(ref.K, device=device),
+            [torch.as_tensor(s.K, device=device) for s in sources],
+            [torch.as_tensor(s.cam_from_world @ inverse, device=device) for s in sources])
+    if not refine:
+        return depth, match_score(*args)
+    result = photometric_refine(*args)
+    return result.depth, result.score
 
 
 def clean_depth(depth: np.ndarray, confidence: np.ndarray, depth_range: tuple[float, float],

@@ -11,7 +11,6 @@ propagates after the finished outputs and ``run.json`` are on disk, so a rerun r
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import logging
 import time
@@ -186,16 +185,15 @@ class DepthRunner:
                  sources: list[ViewInput]) -> DepthPrediction:
         """``predict_depth``; out of memory: half the tile budget (kept for the references
         after it), up to ``OOM_RETRIES`` times. A reference in ``loose_poses`` gets the
-        network's depth without the photometric refinement."""
+        network's depth without the photometric refinement (scored, for its confidence)."""
         search = self.ctx.config.depth
-        if self.index_of[entry.image_id] in self.loose_poses:
-            search = dataclasses.replace(search, photometric=False)
+        refine = self.index_of[entry.image_id] not in self.loose_poses
         for attempt in range(OOM_RETRIES + 1):
             try:
                 with torch.inference_mode():
                     return predict_depth(self.ctx.model, ref, sources, entry.depth_range,
                                          self.ctx.levels, search,
-                                         self.volume_budget, self.tile)
+                                         self.volume_budget, self.tile, refine)
             except (RuntimeError, MemoryError) as exc:
                 if not is_out_of_memory(exc) or attempt == OOM_RETRIES:
                     raise

@@ -224,13 +224,14 @@ class AACVPMVSNet(nn.Module):
 def combine_confidence(outputs: list[LevelOutput], mode: str = "finest") -> torch.Tensor:
     """Confidence of the finest level, or (``product``) times every coarser level's upsampled.
 
-    Shapes: outputs finest first -> (B, H, W) in [0, 1].
+    ``photometric`` is the finest level's here: the depth stage multiplies in the match score
+    afterwards (``inference.predict``). Shapes: outputs finest first -> (B, H, W) in [0, 1].
     """
     conf = outputs[0].confidence
     if mode == "product":
         h, w = conf.shape[-2:]
         for coarser in outputs[1:]:
             conf = conf * upsample_depth(coarser.confidence, h, w)
-    elif mode != "finest":
+    elif mode not in ("finest", "photometric"):
         raise ValueError(f"unknown confidence mode {mode!r}")
     return conf

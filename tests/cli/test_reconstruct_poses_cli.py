@@ -8,8 +8,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from aacvp_cli.io.pfm import read_pfm
 from aacvp_cli.scene import colmap
 from tests.cli.helpers import assert_input_error, run
 from tests.colmap_projects import turned_project
@@ -93,13 +95,23 @@ def test_an_unknown_refine_poses_value_is_one_sentence(turned, weights):
 
 def test_a_reference_whose_pose_pulls_keeps_the_network_depth(tmp_path, weights):
     """The photometric refinement trusts the poses: with ``--refine-poses off`` a turned
-    camera (image id 2) gets the network's depth, the others the refined one."""
+    camera (image id 2) gets the network's depth (only scored, for its confidence), the
+    others the refined one."""
     project = turned_project(tmp_path / "project", SAMPLE, pixels=4.0, images=[2])
     result = run("reconstruct", project, "--weights", weights, "--no-fuse",
                  "--refine-poses", "off", *FAST)
     assert result.exit_code == 0, result.output
     done = _record(project)["references"]
     assert done["0001.jpg"]["photometric_skipped_px"] >= 1.0
-    assert "photometric_seconds" not in done["0001.jpg"]
-    assert done["0000.jpg"]["photometric_seconds"] > 0
     assert "photometric_skipped_px" not in done["0000.jpg"]
+    network = tmp_path / "network"
+    result = run("reconstruct", project, "--out", network, "--weights", weights, "--no-fuse",
+                 "--refine-poses", "off", "--no-photometric", *FAST)
+    assert result.exit_code == 0, result.output
+    depth = {name: (read_pfm(project / "aacvp" / "depth" / f"{name}.pfm"),
+                    read_pfm(network / "depth" / f"{name}.pfm"))
+             for name in ("0000.jpg", "0001.jpg")}
+    np.testing.assert_array_equal(*depth["0001.jpg"])
+    assert not np.array_equal(*depth["0000.jpg"])
+    scored = read_pfm(project / "aacvp" / "confidence" / "0001.jpg.pfm")
+    assert not np.array_equal(scored, read_pfm(network / "confidence" / "0001.jpg.pfm"))

@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from aacvp_cli.inference.photometric import PhotometricConfig, photometric_refine
+from aacvp_cli.inference.photometric import PhotometricConfig, match_score, photometric_refine
 from aacvp_cli.network.hypotheses import epipolar_depth_step
 from tests.geometry.synthetic import (
     intrinsics,
@@ -44,7 +44,7 @@ def test_a_depth_two_pixels_off_returns_to_the_surface():
     truth, ref, srcs, K, Ks, poses = _scene()
     step = _one_pixel_step(truth, K, poses)
     start = truth + 2.0 * step  # two pixels of epipolar motion too far
-    refined, kept = photometric_refine(start, ref, srcs, K, Ks, poses)
+    refined, kept, _ = photometric_refine(start, ref, srcs, K, Ks, poses)
     inner = kept[8:-8, 8:-8]
     assert inner.float().mean() > 0.9
     error_px = ((refined - truth).abs() / step)[8:-8, 8:-8][inner]
@@ -55,7 +55,7 @@ def test_a_depth_two_pixels_off_returns_to_the_surface():
 def test_exact_depth_stays_where_it_is():
     truth, ref, srcs, K, Ks, poses = _scene()
     step = _one_pixel_step(truth, K, poses)
-    refined, _ = photometric_refine(truth, ref, srcs, K, Ks, poses)
+    refined, _, _ = photometric_refine(truth, ref, srcs, K, Ks, poses)
     assert ((refined - truth).abs() / step)[8:-8, 8:-8].median() < 0.05
 
 
@@ -65,10 +65,10 @@ def test_untextured_and_empty_pixels_keep_the_network_depth():
     start = truth + 2.0 * step
     start[:, :10] = 0.0  # no depth there
     flat = torch.zeros_like(ref)
-    refined, kept = photometric_refine(start, flat, [torch.zeros_like(s) for s in srcs], K, Ks,
+    refined, kept, _ = photometric_refine(start, flat, [torch.zeros_like(s) for s in srcs], K, Ks,
                                        poses)
     assert not kept.any() and torch.equal(refined, start)
-    refined, kept = photometric_refine(start, ref, srcs, K, Ks, poses)
+    refined, kept, _ = photometric_refine(start, ref, srcs, K, Ks, poses)
     assert not kept[:, :10].any() and (refined[:, :10] == 0).all()
 
 
@@ -77,7 +77,7 @@ def test_the_search_moves_a_depth_at_most_its_reach():
     step = _one_pixel_step(truth, K, poses)
     cfg = PhotometricConfig(half=4, step_px=0.5)  # reaches 2 px either side, 2.25 with the fit
     start = truth + 6.0 * step
-    refined, kept = photometric_refine(start, ref, srcs, K, Ks, poses, cfg)
+    refined, kept, _ = photometric_refine(start, ref, srcs, K, Ks, poses, cfg)
     moved_px = (refined - start).abs() / _one_pixel_step(start, K, poses)  # its own steps
     assert moved_px.max() <= 2.25 + 1e-3
     assert torch.equal(refined[~kept], start[~kept])
@@ -86,7 +86,27 @@ def test_the_search_moves_a_depth_at_most_its_reach():
 def test_bands_of_rows_give_the_whole_image_result():
     truth, ref, srcs, K, Ks, poses = _scene()
     start = truth + 1.5 * _one_pixel_step(truth, K, poses)
-    whole, kept = photometric_refine(start, ref, srcs, K, Ks, poses)
-    banded, banded_kept = photometric_refine(start, ref, srcs, K, Ks, poses, band_pixels=5 * W)
+    whole, kept, whole_score = photometric_refine(start, ref, srcs, K, Ks, poses)
+    banded, banded_kept, banded_score = photometric_refine(start, ref, srcs, K, Ks, poses,
+                                                           band_pixels=5 * W)
     torch.testing.assert_close(banded, whole, rtol=1e-5, atol=1e-6)
     assert torch.equal(banded_kept, kept)
+    torch.testing.assert_close(banded_score, whole_score, rtol=1e-5, atol=1e-5)
+
+
+def test_the_score_is_high_on_the_surface_low_off_it_and_minus_one_without_depth():
+    truth, ref, srcs, K, Ks, poses = _scene()
+    step = _one_pixel_step(truth, K, poses)
+    inner = (slice(8, -8), slice(8, -8))
+    on = match_score(truth, ref, srcs, K, Ks, poses)
+    off = match_score(truth + 6.0 * step, ref, srcs, K, Ks, poses)
+    assert on[inner].median() > 0.9 and off[inner].median() < on[inner].median() - 0.3
+    start = truth + 2.0 * step
+    start[:, :10] = 0.0
+    refined, kept, score = photometric_refine(start, ref, srcs, K, Ks, poses)
+    assert (score[:, :10] == -1).all()
+    # refined pixels score the best of the search (the input depth is one of its depths),
+    # the others what their depth scores
+    unrefined = match_score(start, ref, srcs, K, Ks, poses)
+    assert (score[kept] >= unrefined[kept]).all() and score[inner][kept[inner]].median() > 0.8
+    assert torch.equal(score[~kept], unrefined[~kept])

@@ -91,11 +91,11 @@ def test_out_of_memory_retries_with_a_smaller_budget(project, weights, monkeypat
     budgets = []
     real = runner.predict_depth
 
-    def flaky(model, ref, sources, depth_range, levels, cfg, budget, tile):
+    def flaky(model, ref, sources, depth_range, levels, cfg, budget, tile, refine):
         budgets.append(budget)
         if len(budgets) == 1:
             raise RuntimeError("CUDA out of memory. Tried to allocate 2.00 GiB")
-        return real(model, ref, sources, depth_range, levels, cfg, budget, tile)
+        return real(model, ref, sources, depth_range, levels, cfg, budget, tile, refine)
 
     monkeypatch.setattr(runner, "predict_depth", flaky)
     summary = _run(project, [3], weights)
