@@ -70,10 +70,11 @@ class DepthConfig:
     inverse_depth: coarse planes uniform in 1/depth (None: as the network was trained, see
     ``NetworkConfig.coarse_spacing``); confidence_mode: ``finest`` (mass near
     the expected depth at the finest level), ``product`` (times the upsampled coarser ones) or
-    ``photometric`` (``finest`` times ``(1 + s) / 2``, ``s`` the NCC score of the final depth
-    in ``inference.photometric``; the default from session 24: it ranks the errors of the
-    held-out synthetic views far better, ``benchmarks/results_confidence.md``; ``finest``
-    where the photometric step is off);
+    ``photometric`` (``finest``'s combined with the NCC score of the final depth,
+    ``inference.photometric.photometric_confidence``: about the probability of being within
+    1 %; the default from session 24, it ranks errors better on the training projects and
+    the synthetic views, ``benchmarks/results_confidence.md``; ``finest`` where the
+    photometric step is off);
     coarse_window: at inference, the coarsest level's depth is the expectation over the planes
     within this many of its most probable one (``network.model.mode_expectation``; 0: over all
     planes, the paper's soft argmax, which training always uses); far_planes: at inference,

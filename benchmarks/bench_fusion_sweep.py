@@ -41,7 +41,7 @@ def settings(defaults) -> list[tuple[str, dict]]:
              if v != defaults.max_depth_diff]
     rows += [(f"--max-reproj {v:g}", {"max_reproj": v}) for v in (0.5, 2.0)
              if v != defaults.max_reproj]
-    rows += [(f"--min-conf {v:g}", {"min_conf": v}) for v in (0.0, 0.3, 0.5, 0.7, 0.9)
+    rows += [(f"--min-conf {v:g}", {"min_conf": v}) for v in (0.0, 0.2, 0.3, 0.5, 0.7, 0.9)
              if v != defaults.min_conf]
     rows += [(f"--min-texture {v:g}", {"min_texture": v}) for v in (0.0, 1.5, 3.0)
              if v != defaults.min_texture]
@@ -119,7 +119,7 @@ def sweep(scenes, runs_by_mode, work: Path, tol: float) -> list[dict]:
     rows = []
     for mode, runs in runs_by_mode.items():
         for label, change in settings(defaults):
-            if mode != "finest" and "min_conf" not in change:
+            if mode != "finest" and "min_conf" not in change and change:
                 continue  # the confidence mode only matters through --min-conf
             config = dataclasses.replace(defaults, write_masks=False, preview=False, **change)
             scores, seconds = [], 0.0

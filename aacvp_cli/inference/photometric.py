@@ -80,6 +80,26 @@ def ncc(ref: torch.Tensor, ref_mean: torch.Tensor, ref_var: torch.Tensor,
     return torch.where(inside, score.clamp(-1, 1), torch.full_like(score, -1.0))
 
 
+#: The photometric confidence (:func:`photometric_confidence`): ``sigmoid(CONF_SCALE * (n +
+#: SCORE_WEIGHT * (1 + s) / 2) + CONF_OFFSET)``, ``n = -log(1 - c)`` of the network's
+#: confidence ``c``, ``s`` the score. ``SCORE_WEIGHT`` chosen on the sparse points of the three
+#: training projects and two held-out synthetic scenes (the ranking improves on all five);
+#: scale and offset fitted as a logistic regression of "within 1 %" on four synthetic
+#: tuning scenes (``python benchmarks/fit_confidence.py``), so the confidence is about the
+#: probability that the depth is within 1 % of the truth there.
+SCORE_WEIGHT = 32.0
+CONF_SCALE = 0.1742
+CONF_OFFSET = -5.0964
+
+
+def photometric_confidence(network: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
+    """Confidence (H, W) in (0, 1) from the network's (H, W, in [0, 1]) and the score of the
+    final depth (H, W, in [-1, 1]); see ``SCORE_WEIGHT``. Monotone in both."""
+    nines = -torch.log1p(-network.float().clamp(0.0, 1.0 - 1e-7))
+    logit = CONF_SCALE * (nines + SCORE_WEIGHT * (1.0 + score.float()) / 2.0) + CONF_OFFSET
+    return torch.sigmoid(logit).to(network.dtype)
+
+
 #: Reference pixels refined at once; larger images go in bands of rows (bounded memory:
 #: about 60 bytes per pixel and source for one depth, plus 4 bytes per pixel and depth).
 BAND_PIXELS = 1 << 20

@@ -20,7 +20,11 @@ import numpy as np
 import torch
 
 from aacvp_cli.config import DepthConfig
-from aacvp_cli.inference.photometric import match_score, photometric_refine
+from aacvp_cli.inference.photometric import (
+    match_score,
+    photometric_confidence,
+    photometric_refine,
+)
 from aacvp_cli.inference.tiling import Tile, choose_tile, plan_tiles
 from aacvp_cli.network.hypotheses import (
     coarse_planes,
@@ -178,8 +182,8 @@ def predict_depth(
     confidence 0. With ``cfg.photometric`` and a grey image in every view (the runner gives
     them), the finest depth is refined photometrically (``inference.photometric``; with
     ``refine`` False it is only scored, for a reference whose pose the refinement should not
-    trust) and, with ``cfg.confidence_mode`` ``photometric``, the confidence is the finest
-    level's times ``(1 + score) / 2``.
+    trust) and, with ``cfg.confidence_mode`` ``photometric``, the confidence is made from the
+    finest level's and that score (``inference.photometric.photometric_confidence``).
     """
     cfg = (cfg or DepthConfig()).for_network(model.config)
     device = ref.features[0].device
@@ -214,7 +218,7 @@ def predict_depth(
         start = time.perf_counter()
         depth, score = refine_photometrically(depth, ref, sources, refine)
         if cfg.confidence_mode == "photometric":
-            confidence = confidence * (1.0 + score.to(confidence.dtype)) / 2.0
+            confidence = photometric_confidence(confidence, score)
         photometric_seconds = time.perf_counter() - start
     depth_np, conf_np = clean_depth(depth.float().cpu().numpy(),
                                     confidence.float().cpu().numpy(), depth_range)

@@ -3,7 +3,12 @@
 import numpy as np
 import torch
 
-from aacvp_cli.inference.photometric import PhotometricConfig, match_score, photometric_refine
+from aacvp_cli.inference.photometric import (
+    PhotometricConfig,
+    match_score,
+    photometric_confidence,
+    photometric_refine,
+)
 from aacvp_cli.network.hypotheses import epipolar_depth_step
 from tests.geometry.synthetic import (
     intrinsics,
@@ -110,3 +115,14 @@ def test_the_score_is_high_on_the_surface_low_off_it_and_minus_one_without_depth
     unrefined = match_score(start, ref, srcs, K, Ks, poses)
     assert (score[kept] >= unrefined[kept]).all() and score[inner][kept[inner]].median() > 0.8
     assert torch.equal(score[~kept], unrefined[~kept])
+
+
+def test_the_photometric_confidence_rises_with_both_signals_and_stays_in_zero_one():
+    network = torch.tensor([0.0, 0.5, 0.9, 0.99, 0.9999, 1.0])
+    scores = torch.linspace(-1.0, 1.0, 9)
+    conf = photometric_confidence(network[:, None].expand(-1, 9), scores[None].expand(6, -1))
+    assert ((conf > 0) & (conf < 1)).all()
+    assert (conf.diff(dim=0) >= 0).all() and (conf.diff(dim=1) > 0).all()
+    assert conf[0, 0] < 0.01 and conf[-1, -1] > 0.9
+    # a pixel the sources do not confirm is doubtful however sure the network is
+    assert photometric_confidence(torch.tensor(0.9999), torch.tensor(0.0)) < 0.5
