@@ -128,6 +128,9 @@ def eval_sparse(
     skip_missing: Annotated[bool, typer.Option(
         "--skip-missing", help="Leave out images without a depth map (a run over --refs) "
         "instead of counting them as misses.")] = False,
+    min_conf: Annotated[float | None, typer.Option(
+        "--min-conf", help="Only depth with confidence >= this counts (the rest as misses: "
+        "coverage falls, the median error is of what is kept).")] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Each depth map against its image's own sparse points (no ground truth needed)."""
@@ -139,7 +142,8 @@ def eval_sparse(
     run = run if run is not None else run_arg
     with image_progress("eval sparse") as on_image:
         report = sparse_check(project, run, images=images, flag_drop=flag_drop,
-                              skip_missing=skip_missing, on_image=on_image, model=model)
+                              skip_missing=skip_missing, on_image=on_image, model=model,
+                              min_conf=min_conf)
     if json_out:
         print_json(report.to_dict())
         return

@@ -94,7 +94,10 @@ def _affine(entry, pred_shape, gt_shape):
     return sx, Kp[0, 2] - sx * K[0, 2], sy, Kp[1, 2] - sy * K[1, 2]
 
 
-def _prediction(file: Path, name: str, min_conf: float | None) -> tuple[np.ndarray | None, str]:
+def confident_prediction(file: Path, name: str,
+                         min_conf: float | None) -> tuple[np.ndarray | None, str]:
+    """``(depth, status)``: the map with 0 where its confidence is below ``min_conf`` (all of
+    it when None); ``(None, "no confidence")`` when that map has no confidence file."""
     pred = read_depth(file)
     if min_conf is None:
         return pred, "ok"
@@ -115,7 +118,8 @@ def _read_conf(path: Path) -> np.ndarray:
     return np.nan_to_num(conf if conf.ndim == 2 else conf[:, :, 0], nan=0.0)
 
 
-def _check_conf_folder(pred_files: dict[str, Path], min_conf: float | None) -> None:
+def check_confidence_folder(pred_files: dict[str, Path], min_conf: float | None) -> None:
+    """With ``min_conf``: one sentence when the maps' run folder has no ``confidence/``."""
     if min_conf is None or not pred_files:
         return
     name, file = next(iter(pred_files.items()))
@@ -147,7 +151,7 @@ def evaluate_depth(
         raise InputError(f"None of the {len(pred_files)} predicted maps in {pred} has the name of "
                          f"one of the {len(gt_files)} ground-truth maps in {gt} (e.g. "
                          f"'{next(iter(pred_files))}' vs '{next(iter(gt_files))}').")
-    _check_conf_folder(pred_files, min_conf)
+    check_confidence_folder(pred_files, min_conf)
     entries = _views_entries(pred_files)
     overall = DepthSums(thresholds=tuple(thresholds))
     images = []
@@ -166,7 +170,7 @@ def _evaluate_one(name, gt_file, pred_file, entry, gt_scale, thresholds, min_con
     truth = read_depth(gt_file, gt_scale)
     if pred_file is None:
         return ImageDepthResult(name, "missing", depth_sums(None, truth, thresholds))
-    pred, status = _prediction(pred_file, name, min_conf)
+    pred, status = confident_prediction(pred_file, name, min_conf)
     if pred is None:
         return ImageDepthResult(name, status, depth_sums(None, truth, thresholds))
     size = (pred.shape[1], pred.shape[0])

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from aacvp_cli.errors import InputError
-from aacvp_cli.evaluation.maps import collect_maps, processed_camera, read_depth, scaled_K
+from aacvp_cli.evaluation.depth import check_confidence_folder, confident_prediction
+from aacvp_cli.evaluation.maps import collect_maps, processed_camera, scaled_K
 from aacvp_cli.geometry.camera import world_to_pixels
 from aacvp_cli.io.layout import OutputLayout
 
@@ -73,9 +74,11 @@ class SparseReport:
     flag_drop: float = FLAG_DROP
     skipped: list[str] = field(default_factory=list)
     model: str | None = None  # the model whose points were the reference (refined or own)
+    min_conf: float | None = None  # depth below this confidence counted as none
 
     def to_dict(self) -> dict:
         return {"levels": list(LEVELS), "flag_drop": self.flag_drop, "model": self.model,
+                "min_conf": self.min_conf,
                 "median_image_within_1pct": self.median_within_1pct,
                 "images": [i.to_dict() for i in self.images],
                 "overall": self.overall.to_dict(),
@@ -178,11 +181,13 @@ def _run_entries(run: Path) -> dict:
 
 def sparse_check(project: Path, run: Path | None = None, images: Path | None = None,
                  flag_drop: float = FLAG_DROP, skip_missing: bool = False,
-                 on_image=None, model: int | None = None) -> SparseReport:
+                 on_image=None, model: int | None = None,
+                 min_conf: float | None = None) -> SparseReport:
     """Check every registered image's depth map in ``run`` (default ``PROJECT/aacvp``).
 
     ``skip_missing``: leave images without a depth map out (a run over a subset of images)
-    instead of counting their observations as misses. ``model``: the model ``sparse/<model>``
+    instead of counting their observations as misses. ``min_conf``: depth with a lower
+    confidence counts as none (a miss). ``model``: the model ``sparse/<model>``
     (default: see ``scene.colmap.choose_model``). When the run's depth maps were made with
     refined poses (``scene.refine``), the refined model's cameras and points are the reference.
     """
@@ -203,8 +208,9 @@ def sparse_check(project: Path, run: Path | None = None, images: Path | None = N
     if not any(view.name in maps for view in scene.views):
         raise InputError(f"None of the {len(maps)} depth maps in {run} belongs to a registered "
                          f"image of {project} (e.g. '{next(iter(maps))}').")
+    check_confidence_folder(maps, min_conf)
     report = check_scene(scene, run, maps, flag_drop=flag_drop, skip_missing=skip_missing,
-                         on_image=on_image)
+                         on_image=on_image, min_conf=min_conf)
     report.model = str(poses.model_dir)
     return report
 
@@ -212,12 +218,14 @@ def sparse_check(project: Path, run: Path | None = None, images: Path | None = N
 def check_scene(scene, run: Path, maps: dict[str, Path] | None = None,
                 points: np.ndarray | None = None, views: Sequence[int] | None = None,
                 flag_drop: float = FLAG_DROP, skip_missing: bool = False,
-                on_image=None) -> SparseReport:
+                on_image=None, min_conf: float | None = None) -> SparseReport:
     """The sparse check of a loaded ``scene``'s depth maps in ``run``.
 
     ``maps``: ``{name: file}`` (default: ``collect_maps(run)``); ``points``: (N,) bool over
     ``scene.points``, only the observations of those points count (e.g. a held-out split);
-    ``views``: indices into ``scene.views`` to check (default: every view).
+    ``views``: indices into ``scene.views`` to check (default: every view); ``min_conf``:
+    depth whose confidence is below it counts as none (an image without a confidence map
+    counts as missing).
     """
     maps = collect_maps(run) if maps is None else maps
     entries = _run_entries(run)
@@ -230,10 +238,11 @@ def check_scene(scene, run: Path, maps: dict[str, Path] | None = None,
         if skip_missing and view.name not in maps:
             skipped.append(view.name)
             continue
-        depth = read_depth(maps[view.name]) if view.name in maps else None
+        depth = (confident_prediction(maps[view.name], view.name, min_conf)[0]
+                 if view.name in maps else None)
         K = map_camera(view, entries.get(view.name), depth.shape) if depth is not None else view.K
         results.append(check_view(view.name, depth, K, view.cam_from_world, scene.points[rows]))
         if on_image is not None:
             on_image(view.name)
     median = _flag(results, flag_drop)
-    return SparseReport(results, _pool(results), median, flag_drop, skipped)
+    return SparseReport(results, _pool(results), median, flag_drop, skipped, min_conf=min_conf)

@@ -49,6 +49,31 @@ def test_eval_sparse_runs(synthetic):
     assert table.exit_code == 0 and "no depth map" in table.stdout
 
 
+def test_eval_sparse_min_conf_keeps_only_the_confident_depth(synthetic, tmp_path):
+    """Exact depth on the left half (confidence 0.9), 1.5 x the truth on the right (0.1): with
+    --min-conf 0.5 only the left counts: coverage falls to its share, no point within 1 % is
+    lost (the right half had none) and the median error falls."""
+    scene = generate_scene(3, num_views=3, size=(48, 32))
+    run_dir = tmp_path / "run"
+    for name, depth in zip(scene.names, scene.depths, strict=True):
+        left = np.arange(depth.shape[1])[None, :] < depth.shape[1] // 2
+        write_pfm(run_dir / "depth" / f"{name}.pfm", np.where(left, depth, 1.5 * depth))
+        write_pfm(run_dir / "confidence" / f"{name}.pfm",
+                  np.where(left, 0.9, 0.1).astype(np.float32) * np.ones_like(depth))
+    project = synthetic / "proj"
+    every = json.loads(run("eval", "sparse", project, run_dir, "--json").stdout)["overall"]
+    result = run("eval", "sparse", project, run_dir, "--json", "--min-conf", "0.5")
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    kept = data["overall"]
+    assert data["min_conf"] == 0.5 and every["coverage"] == pytest.approx(1.0)
+    assert 0.2 < kept["coverage"] < 0.8
+    assert kept["within_1pct"] == pytest.approx(every["within_1pct"])
+    assert kept["within_1pct"] > 0.2 and kept["median_rel"] < every["median_rel"] / 2
+    assert_input_error(run("eval", "sparse", project, synthetic / "run", "--min-conf", "0.5"),
+                       "confidence")
+
+
 def test_eval_cloud_with_plot(tmp_path):
     ref = np.random.default_rng(0).uniform(0, 1, (5000, 3))
     write_ply(tmp_path / "ref.ply", ref)
