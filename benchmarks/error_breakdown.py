@@ -7,7 +7,8 @@ SCENES the ``aacvp synth`` projects with ``gt_depth/``): every reference of each
 
 - visible in N sources: the reference pixel, lifted with its true depth and projected into
   each source the run used, lands on that source's true surface (within 3 % of its depth):
-  0 means no source sees it, so no plane sweep can find it;
+  0 means no source sees it, so no plane sweep can find it; and the same against every other
+  view of the scene (how many views see it at all, chosen as sources or not);
 - depth position: where the true depth sits in the reference's depth range, in inverse depth
   (0 = near end, 1 = far end), as the coarse planes are placed;
 - distance to a depth edge: pixels to the nearest jump of more than 10 % in true depth;
@@ -60,10 +61,11 @@ def bias_cells(true_pos: np.ndarray, pred_pos: np.ndarray) -> str:
             f"{(np.abs(diff) < 0.02).mean():.2f}")
 
 
-def collect(run: Path, scenes: Path) -> dict[str, np.ndarray]:
-    """Per pixel with truth and prediction: rel (relative error), visible, position, edge."""
+def collect(run: Path, scenes: Path, every_view: bool = False) -> dict[str, np.ndarray]:
+    """Per pixel with truth and prediction: rel (relative error), visible, position, edge
+    (and, with ``every_view``, visible_any: how many of the scene's other views see it)."""
     parts: dict[str, list[np.ndarray]] = {"rel": [], "visible": [], "position": [], "edge": [],
-                                          "predicted": []}
+                                          "predicted": [], "visible_any": []}
     for scene in sorted(p for p in scenes.glob("scene_*") if (run / p.name).is_dir()):
         views = json.loads((run / scene.name / "views.json").read_text())
         rec = pycolmap.Reconstruction(str(scene / "sparse" / "0"))
@@ -86,12 +88,15 @@ def collect(run: Path, scenes: Path) -> dict[str, np.ndarray]:
             safe = np.maximum(gt, 1e-9)
             parts["rel"].append((np.abs(pred - gt) / safe)[ok])
             parts["visible"].append(visible_count(gt, K, T, sources)[ok])
+            if every_view:
+                others = [(truth[n], *_camera(by_name[n], rec)) for n in by_name if n != name]
+                parts["visible_any"].append(visible_count(gt, K, T, others)[ok])
             parts["position"].append(range_position(gt, lo, hi)[ok])
             parts["predicted"].append(range_position(pred, lo, hi)[ok])
             parts["edge"].append(edge_distance(gt)[ok])
     if not parts["rel"]:
         raise SystemExit(f"no depth maps of {scenes} under {run}")
-    return {k: np.concatenate(v) for k, v in parts.items()}
+    return {k: np.concatenate(v) for k, v in parts.items() if v}
 
 
 def table(title: str, rel: np.ndarray, bins: list[tuple[str, np.ndarray]]) -> None:
@@ -110,13 +115,16 @@ def main() -> None:
     if len(args.pairs) % 2:
         parser.error("give RUN SCENES pairs")
     for run, scenes in zip(args.pairs[::2], args.pairs[1::2], strict=True):
-        d = collect(run, scenes)
+        d = collect(run, scenes, every_view=True)
         rel = d["rel"]
         print(f"\n### {run} ({len(rel):,} pixels): AbsRel {rel.mean():.3f}, within 1 % "
               f"{(rel < 0.01).mean():.3f}")
         most = int(d["visible"].max())
         table("visible in", rel,
               [(f"{n} sources", d["visible"] == n) for n in range(most + 1)])
+        table("visible in, of every other view", rel,
+              [(f"{n} views", np.minimum(d["visible_any"], 3) == n) for n in range(3)]
+              + [("3 or more views", d["visible_any"] >= 3)])
         pos = d["position"]
         table("depth position (inverse depth, 0 = near)", rel,
               _ranges(pos, [-np.inf, 0.2, 0.4, 0.6, 0.8, np.inf]))
