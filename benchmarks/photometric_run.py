@@ -23,12 +23,8 @@ import numpy as np
 import torch
 
 from aacvp_cli.inference.images import grey_levels, load_processed_image
-from aacvp_cli.inference.photometric import (
-    PhotometricConfig,
-    match_score,
-    photometric_confidence,
-    photometric_refine,
-)
+from aacvp_cli.inference.photometric import PhotometricConfig, photometric_confidence
+from aacvp_cli.inference.predict import ViewInput, refine_photometrically
 from aacvp_cli.inference.runner import loose_poses
 from aacvp_cli.io.layout import OutputLayout
 from aacvp_cli.io.pfm import read_pfm, write_pfm
@@ -56,6 +52,12 @@ def grey(view, grid) -> torch.Tensor:
     return torch.from_numpy(grey_levels(load_processed_image(view, grid)))
 
 
+def view_input(view, size) -> ViewInput:
+    """What ``predict.refine_photometrically`` reads of a view: its processed camera and grey
+    image (no features)."""
+    return ViewInput([], size.K, view.cam_from_world, size.height, size.width, grey(view, size))
+
+
 def refine_run(project: Path, run: Path, cfg: PhotometricConfig | None = None
                ) -> Iterator[RefinedMap]:
     """Every depth map of ``run`` (made without the photometric step) as the depth stage
@@ -80,17 +82,12 @@ def refine_run(project: Path, run: Path, cfg: PhotometricConfig | None = None
             other = next((e for e in entries if e.image_id == view.image_id), None)
             src_grids.append(other.processed if other is not None and other.processed
                              else _scaled(view, grid))
-        inverse = np.linalg.inv(ref_view.cam_from_world)
-        inputs = (torch.from_numpy(depth), grey(ref_view, grid),
-                  [grey(v, g) for v, g in zip(srcs, src_grids, strict=True)],
-                  torch.from_numpy(grid.K), [torch.from_numpy(g.K) for g in src_grids],
-                  [torch.from_numpy(v.cam_from_world @ inverse) for v in srcs], cfg)
-        if entry.image_id in loose:
-            final, refined, score = depth, None, match_score(*inputs).numpy()
-        else:
-            result = photometric_refine(*inputs)
-            final, refined, score = (result.depth.numpy(), result.refined.numpy(),
-                                     result.score.numpy())
+        trusted = entry.image_id not in loose
+        result = refine_photometrically(
+            torch.from_numpy(depth), view_input(ref_view, grid),
+            [view_input(v, g) for v, g in zip(srcs, src_grids, strict=True)], trusted, cfg)
+        final, score = result.depth.numpy(), result.score.numpy()
+        refined = result.refined.numpy() if trusted else None
         yield RefinedMap(entry.name, depth, read_pfm(layout.confidence(entry.name)), final,
                          refined, score, time.perf_counter() - start)
 

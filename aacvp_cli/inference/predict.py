@@ -21,6 +21,8 @@ import torch
 
 from aacvp_cli.config import DepthConfig
 from aacvp_cli.inference.photometric import (
+    PhotometricConfig,
+    PhotometricResult,
     match_score,
     photometric_confidence,
     photometric_refine,
@@ -216,7 +218,7 @@ def predict_depth(
     photometric_seconds = None
     if cfg.photometric and ref.grey is not None and all(s.grey is not None for s in sources):
         start = time.perf_counter()
-        depth, score = refine_photometrically(depth, ref, sources, refine)
+        depth, _, score = refine_photometrically(depth, ref, sources, refine)
         if cfg.confidence_mode == "photometric":
             confidence = photometric_confidence(confidence, score)
         photometric_seconds = time.perf_counter() - start
@@ -226,20 +228,22 @@ def predict_depth(
 
 
 def refine_photometrically(depth: torch.Tensor, ref: ViewInput, sources: list[ViewInput],
-                           refine: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(depth, score)`` (H, W): ``inference.photometric.photometric_refine`` of the finest
-    depth with the grey images of ``ref`` and ``sources`` (every view must have one), or with
-    ``refine`` False the depth as it is and its ``match_score``."""
+                           refine: bool = True,
+                           cfg: PhotometricConfig | None = None) -> PhotometricResult:
+    """``inference.photometric.photometric_refine`` of the finest depth (H, W) with the grey
+    images of ``ref`` and ``sources`` (every view must have one), or with ``refine`` False
+    the depth as it is (nothing refined) and its ``match_score``; ``cfg``: the search
+    (default ``PhotometricConfig()``)."""
     device = depth.device
     inverse = np.linalg.inv(ref.cam_from_world)
     args = (depth, ref.grey.to(device), [s.grey.to(device) for s in sources],
             torch.as_tensor(ref.K, device=device),
             [torch.as_tensor(s.K, device=device) for s in sources],
-            [torch.as_tensor(s.cam_from_world @ inverse, device=device) for s in sources])
+            [torch.as_tensor(s.cam_from_world @ inverse, device=device) for s in sources], cfg)
     if not refine:
-        return depth, match_score(*args)
-    result = photometric_refine(*args)
-    return result.depth, result.score
+        return PhotometricResult(depth, torch.zeros_like(depth, dtype=torch.bool),
+                                 match_score(*args))
+    return photometric_refine(*args)
 
 
 def clean_depth(depth: np.ndarray, confidence: np.ndarray, depth_range: tuple[float, float],

@@ -186,13 +186,12 @@ class DepthRunner:
         """``predict_depth``; out of memory: half the tile budget (kept for the references
         after it), up to ``OOM_RETRIES`` times. A reference in ``loose_poses`` gets the
         network's depth without the photometric refinement (scored, for its confidence)."""
-        search = self.ctx.config.depth
         refine = self.index_of[entry.image_id] not in self.loose_poses
         for attempt in range(OOM_RETRIES + 1):
             try:
                 with torch.inference_mode():
                     return predict_depth(self.ctx.model, ref, sources, entry.depth_range,
-                                         self.ctx.levels, search,
+                                         self.ctx.levels, self.ctx.config.depth,
                                          self.volume_budget, self.tile, refine)
             except (RuntimeError, MemoryError) as exc:
                 if not is_out_of_memory(exc) or attempt == OOM_RETRIES:
