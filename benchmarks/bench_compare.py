@@ -2,6 +2,7 @@
 
     python benchmarks/bench_compare.py REV [--project ../shared/data/temple_ring] [--refs 8]
         [--threads 2] [--repeats 1] [--precision auto|bf16|fp32]
+        [--checkout-option=--no-photometric ...]
 
 Both versions run the real CLI (``aacvp reconstruct --no-fuse --refs ...``) in their own
 process, REV from a temporary ``git worktree`` (its code first on ``PYTHONPATH``),
@@ -11,7 +12,9 @@ nothing depends on the API either version has. From each run's ``run.json``: *co
 first reference's seconds (features of the reference and all its sources computed inside the
 timed region), *warm* the median of the others (their images mostly in the feature cache, as
 in a project run); also the wall time of the process and its peak RSS. Prints a Markdown table
-with the CPU's name and bf16 / AMX flags.
+with the CPU's name and bf16 / AMX flags. ``--checkout-option`` (repeatable) passes an option to
+this checkout's ``reconstruct`` only, e.g. ``--no-photometric`` to time the same work as a
+version without the photometric step (59ec1b2).
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ BUILD = ("try:\n    from aacvp_cli.network.cpu_kernels import load_kernel\nexcep
 
 
 def run_once(code: Path, project: Path, refs: list[str], threads: int, work: Path,
-             precision: str = "auto") -> dict:
+             precision: str = "auto", options: tuple[str, ...] = ()) -> dict:
     """One ``reconstruct --no-fuse`` with ``code`` first on the path; its timings."""
     out = work / "run"
     shutil.rmtree(out, ignore_errors=True)
@@ -65,7 +68,7 @@ def run_once(code: Path, project: Path, refs: list[str], threads: int, work: Pat
     subprocess.run([sys.executable, "-c", BUILD], env=env, cwd=work, check=True)
     command = [sys.executable, "-c", LAUNCH, "reconstruct", str(project), "--out", str(out),
                "--no-fuse", "--weights", str(weights), "--threads", str(threads),
-               "--refs", ",".join(refs), "--precision", precision]
+               "--refs", ",".join(refs), "--precision", precision, *options]
     start = time.perf_counter()
     # cwd: not this checkout, whose folder would come first on the child's path
     result = subprocess.run(command, env=env, capture_output=True, text=True, cwd=work)
@@ -93,6 +96,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--precision", default="auto", help="auto, bf16 or fp32 (both versions)")
+    parser.add_argument("--checkout-option", action="append", default=[],
+                        help="an option for this checkout's reconstruct only (repeatable)")
     args = parser.parse_args()
     refs = registered(args.project)[: args.refs]
     with tempfile.TemporaryDirectory() as tmp:
@@ -106,15 +111,19 @@ def main() -> None:
         try:
             rows = {"checkout": [], short: []}
             for _ in range(args.repeats):
-                for label, code in (("checkout", REPO), (short, tree)):
+                for label, code, options in (("checkout", REPO, args.checkout_option),
+                                             (short, tree, [])):
                     rows[label].append(run_once(code, args.project, refs, args.threads,
-                                                Path(tmp) / label, args.precision))
+                                                Path(tmp) / label, args.precision,
+                                                tuple(options)))
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force",
                             str(tree)], capture_output=True)
     print(f"CPU: {cpu_name()} ({cpu_flags()}); {args.threads} threads; precision "
           f"{args.precision}; "
-          f"{args.project.name}, {len(refs)} references, each version with its own weights")
+          f"{args.project.name}, {len(refs)} references, each version with its own weights"
+          + (f"; checkout with {' '.join(args.checkout_option)}" if args.checkout_option
+             else ""))
     print("| code | cold s/view | warm s/view | wall s | peak RSS MB |")
     print("|---|---|---|---|---|")
     for label, runs in rows.items():
