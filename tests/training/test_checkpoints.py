@@ -210,15 +210,15 @@ def test_memory_layouts_train_the_same_step(tmp_path):
                  if p.grad is not None}
         results.append((loss, grads))
     loss_a, grads_a = results[0]
-    # the scale of a real gradient; a parameter whose gradient is zero in exact arithmetic
-    # (the logits' bias: the softmax over the planes ignores a constant) has only rounding
-    # left, whose direction is noise on any layout
     scale = max(float(g.norm()) for g in grads_a.values())
     for loss_b, grads_b in results[1:]:
         assert loss_a == pytest.approx(loss_b, rel=1e-4) and grads_a.keys() == grads_b.keys()
         for key, grad in grads_a.items():  # float rounding differs with the layout
             other = grads_b[key]
-            if max(float(grad.norm()), float(other.norm())) < 1e-6 * scale:
+            if key.endswith("prob.bias"):
+                # the logits' bias: the softmax over the planes ignores a constant, so its
+                # gradient is zero in exact arithmetic and its sign is rounding noise
+                assert max(float(grad.norm()), float(other.norm())) < 1e-5 * scale, key
                 continue
             cosine = torch.nn.functional.cosine_similarity(grad.flatten(), other.flatten(), 0)
             assert cosine > 0.999, key
