@@ -8,6 +8,10 @@ with AbsRel 0.18 (``benchmarks/bench_overfit.py --iterations 120 --size 48x32``,
 ``benchmarks/results_overfit.md``, session 17), so this test fails on a recipe that cannot
 fit. 48 x 32 keeps it under a minute on two AVX2 cores in fp32 (64 x 48 took 69 s in CI); at
 fewer iterations the eval-mode BatchNorm statistics have not settled on the shipped recipe.
+It trains in fp32 on every CPU: bf16 steps are not reproducible from run to run on a CPU
+with native bf16, and on the avx512_bf16 EPYC of session 25 one bf16 run in five stalled
+(loss 19.6 -> 4.15, where the others reach 0.34-0.36), so a bf16 check would fail at random
+rather than on a recipe that cannot fit; fp32 gives the same losses every run (0.339).
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ from aacvp_cli.training.overfit import overfit_one_sample
 
 def test_recipe_fits_one_sample(tmp_path):
     torch.set_num_threads(2)
-    result = overfit_one_sample(tmp_path / "cache", iterations=120, size=(48, 32))
+    result = overfit_one_sample(tmp_path / "cache", iterations=120, size=(48, 32),
+                                precision="fp32")
     assert all(torch.isfinite(torch.tensor(result.losses)))
     assert min(result.losses[-10:]) < 0.1 * result.losses[0], result.summary()
     assert result.abs_rel < 0.08, result.summary()
