@@ -1,15 +1,24 @@
 """3D convolutions for bfloat16 CPU training whose weight gradient is checked and repaired.
 
-On Xeons with AMX, torch 2.13's oneDNN (3.12) computes the weight gradient of bf16 3D
-convolutions with ``brgconv_bwd_w:avx10_1_512_amx``, which returns NaN for a batch of two or
-more at some shapes (seen: 16 -> 32 stride 2 on ``(B, 16, 8, 128, 160)`` and 32 -> 32 on
-``(B, 32, 4, 64, 80)``, B >= 2; the same layers with B = 1 are finite) from finite inputs and
-output gradients. Every training step is then skipped. Capping oneDNN below AMX avoids it but
-makes a training step about twice as slow (4.9-5.6 s against 2.5-3.2 s at batch 4, 160x128,
-2 threads), so instead the weight gradient is checked: when the batched result is not finite it
-is recomputed one sample at a time and summed in float32, and if that fails too, in float32.
-The level that worked is remembered per shape, so a shape that always fails costs one extra
-kernel once. The forward pass and the input gradient are oneDNN's, unchanged.
+oneDNN's (3.12, torch 2.13) bf16 weight gradient of 3D convolutions is wrong at some shapes,
+in two ways seen so far, from finite inputs and output gradients:
+
+- on Xeons with AMX (``brgconv_bwd_w:avx10_1_512_amx``), NaN for a batch of two or more
+  (16 -> 32 stride 2 on ``(B, 16, 8, 128, 160)``, 32 -> 32 on ``(B, 32, 4, 64, 80)``; the
+  same layers with B = 1 are finite): every training step was skipped;
+- on the AMD EPYC with avx512_bf16 (no AMX), finite garbage (53-59 % of the entries off,
+  up to 1e35) for every volume of depth 2 in NCDHW layout, at any batch size and channel
+  count: the U-Net's deepest level on the 8-plane residual volumes. Most steps then had an
+  infinite gradient norm (skipped) and the others were clipped by garbage, with Adam
+  walking the two 64 -> 64 convolutions at random (found in session 26; the rest agree with
+  float32 to 0.5 %).
+
+Capping oneDNN below AMX avoids the first but makes a step about twice as slow, so instead the
+weight gradient is checked. The first time a shape is seen, the batched bf16 result is compared
+with float32 (and, if it disagrees, the per-sample bf16 sum); the first that agrees within
+``AGREEMENT`` of the largest entry is remembered for that shape, float32 when neither does.
+Later calls keep the remembered strategy and still step down when a result is not finite.
+The forward pass and the input gradient are oneDNN's, unchanged.
 """
 
 from __future__ import annotations
@@ -17,6 +26,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+#: Largest difference from float32, relative to its largest entry, a bf16 weight gradient may
+#: have on its first-use check (bf16 rounding gives about 0.005 on the U-Net's layers).
+AGREEMENT = 0.05
 #: Shape key -> first strategy to try: 0 batched bf16, 1 per-sample bf16, 2 float32.
 _START_LEVEL: dict[tuple, int] = {}
 
@@ -62,15 +74,36 @@ class _GuardedConvolution(torch.autograd.Function):
                 grad_out, x, weight, None, stride, padding, dilation, transposed,
                 output_padding, groups, [True, False, False])[0]
         if ctx.needs_input_grad[1]:
-            key = (tuple(x.shape), tuple(weight.shape), repr(params), x.dtype)
-            level = _START_LEVEL.get(key, 0)
-            while True:
-                grad_w = _weight_grad(grad_out, x, weight, params, level)
-                if level == 2 or bool(torch.isfinite(grad_w).all()):
-                    break
-                level += 1
-            _START_LEVEL[key] = level
+            key = (tuple(x.shape), tuple(weight.shape), repr(params), x.dtype,
+                   _layout(x) == torch.channels_last_3d)
+            if key not in _START_LEVEL:
+                level, grad_w = _first_use(grad_out, x, weight, params)
+                if level is not None:
+                    _START_LEVEL[key] = level
+            else:
+                level = _START_LEVEL[key]
+                while True:
+                    grad_w = _weight_grad(grad_out, x, weight, params, level)
+                    if level == 2 or bool(torch.isfinite(grad_w).all()):
+                        break
+                    level += 1
+                _START_LEVEL[key] = level
         return grad_x, grad_w, None
+
+
+def _first_use(grad_out, x, weight, params) -> tuple[int | None, torch.Tensor]:
+    """The first strategy whose weight gradient agrees with float32 here, and that gradient
+    (None and the float32 one when that is all zero: nothing to judge by, check next time)."""
+    exact = _weight_grad(grad_out, x, weight, params, 2)
+    scale = float(exact.float().abs().max())
+    if scale == 0.0:
+        return None, exact
+    for level in (0, 1):
+        grad_w = _weight_grad(grad_out, x, weight, params, level)
+        difference = float((grad_w.float() - exact.float()).abs().max())
+        if difference <= AGREEMENT * scale:  # False for NaN
+            return level, grad_w
+    return 2, exact
 
 
 def _layout(x: torch.Tensor) -> torch.memory_format:

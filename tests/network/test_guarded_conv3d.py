@@ -1,4 +1,5 @@
-"""Guarded bf16 3D convolutions: same gradients as autograd, and a NaN weight gradient repaired."""
+"""Guarded bf16 3D convolutions: same gradients as autograd, and a NaN or wrong weight
+gradient repaired."""
 
 import pytest
 import torch
@@ -50,7 +51,8 @@ def test_a_non_finite_weight_gradient_is_recomputed_per_sample_and_remembered(mo
     monkeypatch.setattr(guarded_conv3d, "_weight_grad", batched_gives_nan)
     monkeypatch.setattr(guarded_conv3d, "_START_LEVEL", {})
     _, _, gw = _grads(module, x, guarded=True)
-    assert levels == [0, 1]  # the batched result failed, the per-sample one was used
+    assert levels == [2, 0, 1]  # float32 first (the check), the batched result failed, the
+    # per-sample one agreed and was used
     assert torch.isfinite(gw).all() and (gw - gw_ref).norm() / gw_ref.norm() < 2e-2
     levels.clear()
     _grads(module, x, guarded=True)
@@ -79,3 +81,47 @@ def test_regularizer_trains_with_finite_gradients_at_the_training_batch_shape():
     (logits.float() ** 2).mean().backward()
     bad = [n for n, p in reg.named_parameters() if not torch.isfinite(p.grad).all()]
     assert bad == []
+
+
+def test_a_finite_but_wrong_weight_gradient_is_caught_on_first_use(monkeypatch):
+    torch.manual_seed(0)
+    module = nn.Conv3d(8, 16, 3, padding=1, bias=False)
+    x = torch.randn(2, 8, 4, 12, 16)
+    _, _, gw_ref = _grads(module, x, guarded=False)
+    real = guarded_conv3d._weight_grad
+    levels = []
+
+    def bf16_is_garbage(grad_out, inp, weight, params, level):
+        levels.append(level)
+        result = real(grad_out, inp, weight, params, level)
+        return result + 1e3 * torch.randn_like(result) if level < 2 else result
+
+    monkeypatch.setattr(guarded_conv3d, "_weight_grad", bf16_is_garbage)
+    monkeypatch.setattr(guarded_conv3d, "_START_LEVEL", {})
+    _, _, gw = _grads(module, x, guarded=True)
+    assert levels == [2, 0, 1]  # neither bf16 result agreed with float32: float32 kept
+    assert (gw - gw_ref).norm() / gw_ref.norm() < 2e-2
+    levels.clear()
+    _grads(module, x, guarded=True)
+    assert levels == [2]
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_depth_two_volumes_get_the_float32_weight_gradient(channels_last, monkeypatch):
+    # oneDNN's bf16 weight gradient was garbage (up to 1e35) for every volume of depth 2 on the
+    # avx512_bf16 EPYC: the U-Net's deepest level on the 8-plane residual volumes.
+    monkeypatch.setattr(guarded_conv3d, "_START_LEVEL", {})
+    torch.manual_seed(0)
+    conv = nn.Conv3d(16, 16, 3, padding=1, bias=False)
+    fmt = torch.channels_last_3d if channels_last else torch.contiguous_format
+    x = torch.randn(2, 16, 2, 16, 20).relu().contiguous(memory_format=fmt)
+    g = torch.randn(2, 16, 2, 16, 20)
+    # oracle: the depth padding made explicit, float64
+    x64, w64 = x.double(), conv.weight.detach().double().requires_grad_()
+    y64 = nn.functional.conv3d(nn.functional.pad(x64, (0, 0, 0, 0, 1, 1)), w64, padding=(0, 1, 1))
+    (oracle,) = torch.autograd.grad(y64, w64, g.double())
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = conv3d(conv, x.requires_grad_())
+    (gw,) = torch.autograd.grad(y, conv.weight, g.to(y.dtype))
+    error = (gw.double() - oracle).abs().max() / oracle.abs().max()
+    assert error < guarded_conv3d.AGREEMENT
