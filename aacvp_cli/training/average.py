@@ -1,0 +1,94 @@
+"""Average the weights of several checkpoints of one network (a "weight average" or "soup").
+
+Checkpoints along one training run (or fine-tunes from one file) sit in one basin of the loss;
+their parameter average is often a flatter, better point than any of them. Every floating
+tensor of the state dict is averaged with the given weights (BatchNorm running statistics
+included); integer tensors (``num_batches_tracked``) take the largest value. The configs must
+agree, except that a file without learned source weights (``source_weights: false``) joins a
+run with them as the network those weights start from: its missing weighting layers are the
+zero-initialised ones (``network/source_weights.py``: the plain mean).
+
+Usage: ``python -m aacvp_cli.training.average OUT IN1 IN2 ... [--weights W1 W2 ...]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from aacvp_cli.config import LEGACY_NETWORK, NetworkConfig
+from aacvp_cli.errors import InputError
+from aacvp_cli.network.checkpoint import (
+    FORMAT,
+    file_sha256,
+    model_from_payload,
+    read_checkpoint,
+    save_checkpoint,
+)
+from aacvp_cli.network.model import AACVPMVSNet
+
+
+def _config(payload: dict, path: Path) -> dict:
+    if not (isinstance(payload, dict) and payload.get("format") == FORMAT):
+        raise InputError(f"{path} is not an aacvp checkpoint; average only files of this tool.")
+    return {**LEGACY_NETWORK, **payload["config"]}
+
+
+def average_states(states: list[dict], weights: list[float]) -> dict:
+    """Weighted mean of state dicts with the same keys and shapes (weights summing to 1)."""
+    out = {}
+    for key in states[0]:
+        tensors = [s[key] for s in states]
+        if tensors[0].is_floating_point():
+            mean = sum(w * t.double() for w, t in zip(weights, tensors, strict=True))
+            out[key] = mean.to(tensors[0].dtype)
+        else:
+            out[key] = torch.stack(tensors).amax(0)
+    return out
+
+
+def average_checkpoints(paths: list[Path], out: Path, weights: list[float] | None = None) -> dict:
+    """Write the average of ``paths`` to ``out``; returns what was recorded.
+
+    Raises InputError when the files hold different networks or the weights do not match.
+    """
+    if len(paths) < 2:
+        raise InputError("Give at least two checkpoints to average.")
+    weights = weights or [1.0] * len(paths)
+    if len(weights) != len(paths) or min(weights) < 0 or sum(weights) <= 0:
+        raise InputError("Give one non-negative weight per checkpoint, not all zero.")
+    weights = [w / sum(weights) for w in weights]
+    payloads = [read_checkpoint(p) for p in paths]
+    configs = [_config(p, path) for p, path in zip(payloads, paths, strict=True)]
+    target = dict(configs[0])
+    target["source_weights"] = any(c.get("source_weights", False) for c in configs)
+    model = AACVPMVSNet(NetworkConfig(**target))
+    states = []
+    for payload, config, path in zip(payloads, configs, paths, strict=True):
+        if {**config, "source_weights": target["source_weights"]} != target:
+            raise InputError(f"{path} holds another network ({config}); average one network.")
+        state = dict(payload["state_dict"])
+        if not config.get("source_weights", False) and target["source_weights"]:
+            fresh = model.state_dict()  # the weighting's zero-initialised layers: the plain mean
+            state.update({k: v for k, v in fresh.items() if k not in state})
+        states.append(state)
+    payload = {"format": FORMAT, "config": target, "state_dict": average_states(states, weights)}
+    averaged = model_from_payload(payload, out)
+    record = {"averaged": [str(p) for p in paths], "average_weights": weights}
+    save_checkpoint(out, averaged, record)
+    return {**record, "sha256": file_sha256(out), "path": str(out)}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out", type=Path)
+    parser.add_argument("inputs", nargs="+", type=Path)
+    parser.add_argument("--weights", nargs="*", type=float, default=None)
+    args = parser.parse_args(argv)
+    print(average_checkpoints(args.inputs, args.out, args.weights))
+
+
+if __name__ == "__main__":
+    main()
