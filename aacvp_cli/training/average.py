@@ -14,6 +14,7 @@ Usage: ``python -m aacvp_cli.training.average OUT IN1 IN2 ... [--weights W1 W2 .
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import torch
@@ -87,7 +88,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("inputs", nargs="+", type=Path)
     parser.add_argument("--weights", nargs="*", type=float, default=None)
     args = parser.parse_args(argv)
-    print(average_checkpoints(args.inputs, args.out, args.weights))
+    try:
+        print(average_checkpoints(args.inputs, args.out, args.weights))
+    except InputError as exc:  # the user's to fix: one sentence, exit 2
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

@@ -70,3 +70,11 @@ def test_different_networks_or_bad_weights_are_refused(tmp_path):
     with pytest.raises(InputError, match="at least two"):
         average_checkpoints([tmp_path / "a.pt"], tmp_path / "m.pt")
     assert not (tmp_path / "m.pt").exists()
+
+
+def test_the_command_line_ends_a_user_error_with_one_sentence_and_exit_2(tmp_path, capsys):
+    _saved(tmp_path / "a.pt", NetworkConfig(), 1)
+    with pytest.raises(SystemExit) as stop:
+        main([str(tmp_path / "m.pt"), str(tmp_path / "a.pt")])
+    assert stop.value.code == 2
+    assert capsys.readouterr().err.strip() == "error: Give at least two checkpoints to average."
