@@ -35,7 +35,10 @@ def test_guarded_convolution_matches_autograd(module):
     assert (gw - gw_ref).norm() / gw_ref.norm() < 2e-2
 
 
-def test_a_non_finite_weight_gradient_is_recomputed_per_sample_and_remembered(monkeypatch):
+def _corrupted_run(monkeypatch, corrupt):
+    """Gradients of a guarded convolution whose weight-gradient strategies are passed through
+    ``corrupt(result, level)``; returns (the reference gradient, a function running one
+    guarded step and returning its weight gradient, the list of strategies tried)."""
     torch.manual_seed(0)
     module = nn.Conv3d(8, 16, 3, padding=1, bias=False)
     x = torch.randn(2, 8, 4, 12, 16)
@@ -43,19 +46,24 @@ def test_a_non_finite_weight_gradient_is_recomputed_per_sample_and_remembered(mo
     real = guarded_conv3d._weight_grad
     levels = []
 
-    def batched_gives_nan(grad_out, inp, weight, params, level):
+    def corrupted(grad_out, inp, weight, params, level):
         levels.append(level)
-        result = real(grad_out, inp, weight, params, level)
-        return result * float("nan") if level == 0 else result
+        return corrupt(real(grad_out, inp, weight, params, level), level)
 
-    monkeypatch.setattr(guarded_conv3d, "_weight_grad", batched_gives_nan)
+    monkeypatch.setattr(guarded_conv3d, "_weight_grad", corrupted)
     monkeypatch.setattr(guarded_conv3d, "_START_LEVEL", {})
-    _, _, gw = _grads(module, x, guarded=True)
+    return gw_ref, lambda: _grads(module, x, guarded=True)[2], levels
+
+
+def test_a_non_finite_weight_gradient_is_recomputed_per_sample_and_remembered(monkeypatch):
+    gw_ref, step, levels = _corrupted_run(
+        monkeypatch, lambda result, level: result * float("nan") if level == 0 else result)
+    gw = step()
     assert levels == [2, 0, 1]  # float32 first (the check), the batched result failed, the
     # per-sample one agreed and was used
     assert torch.isfinite(gw).all() and (gw - gw_ref).norm() / gw_ref.norm() < 2e-2
     levels.clear()
-    _grads(module, x, guarded=True)
+    step()
     assert levels == [1]  # remembered for this shape: no second failing batched kernel
 
 
@@ -84,25 +92,14 @@ def test_regularizer_trains_with_finite_gradients_at_the_training_batch_shape():
 
 
 def test_a_finite_but_wrong_weight_gradient_is_caught_on_first_use(monkeypatch):
-    torch.manual_seed(0)
-    module = nn.Conv3d(8, 16, 3, padding=1, bias=False)
-    x = torch.randn(2, 8, 4, 12, 16)
-    _, _, gw_ref = _grads(module, x, guarded=False)
-    real = guarded_conv3d._weight_grad
-    levels = []
-
-    def bf16_is_garbage(grad_out, inp, weight, params, level):
-        levels.append(level)
-        result = real(grad_out, inp, weight, params, level)
-        return result + 1e3 * torch.randn_like(result) if level < 2 else result
-
-    monkeypatch.setattr(guarded_conv3d, "_weight_grad", bf16_is_garbage)
-    monkeypatch.setattr(guarded_conv3d, "_START_LEVEL", {})
-    _, _, gw = _grads(module, x, guarded=True)
+    gw_ref, step, levels = _corrupted_run(
+        monkeypatch,
+        lambda result, level: result + 1e3 * torch.randn_like(result) if level < 2 else result)
+    gw = step()
     assert levels == [2, 0, 1]  # neither bf16 result agreed with float32: float32 kept
     assert (gw - gw_ref).norm() / gw_ref.norm() < 2e-2
     levels.clear()
-    _grads(module, x, guarded=True)
+    step()
     assert levels == [2]
 
 
