@@ -7,8 +7,9 @@ in two ways seen so far, from finite inputs and output gradients:
   (16 -> 32 stride 2 on ``(B, 16, 8, 128, 160)``, 32 -> 32 on ``(B, 32, 4, 64, 80)``; the
   same layers with B = 1 are finite): every training step was skipped;
 - on the AMD EPYC with avx512_bf16 (no AMX), finite garbage (53-59 % of the entries off,
-  up to 1e35) for every volume of depth 2 in NCDHW layout, at any batch size and channel
-  count: the U-Net's deepest level on the 8-plane residual volumes. Most steps then had an
+  up to 1e35) for every volume of depth 2, any channel count (through autograd even at batch
+  1; the per-sample weight-only call here agreed to 0.8 % in 10 draws of 10): the U-Net's
+  deepest level on the 8-plane residual volumes. Most steps then had an
   infinite gradient norm (skipped) and the others were clipped by garbage, with Adam
   walking the two 64 -> 64 convolutions at random (found in session 26; the rest agree with
   float32 to 0.5 %).
