@@ -68,15 +68,15 @@ class _GuardedConvolution(torch.autograd.Function):
         x, weight = ctx.saved_tensors
         params = ctx.params
         stride, padding, dilation, transposed, output_padding, groups = params
-        grad_out = grad_out.contiguous(memory_format=_layout(x))
+        layout = _layout(x)
+        grad_out = grad_out.contiguous(memory_format=layout)
         grad_x = grad_w = None
         if ctx.needs_input_grad[0]:
             grad_x = torch.ops.aten.convolution_backward(
                 grad_out, x, weight, None, stride, padding, dilation, transposed,
                 output_padding, groups, [True, False, False])[0]
         if ctx.needs_input_grad[1]:
-            key = (tuple(x.shape), tuple(weight.shape), repr(params), x.dtype,
-                   _layout(x) == torch.channels_last_3d)
+            key = (tuple(x.shape), tuple(weight.shape), repr(params), x.dtype, layout)
             if key not in _START_LEVEL:
                 level, grad_w = _first_use(grad_out, x, weight, params)
                 if level is not None:

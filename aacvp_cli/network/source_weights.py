@@ -41,6 +41,13 @@ class SourceWeighting(nn.Module):
         return (LOGIT_BOUND * torch.tanh(raw / LOGIT_BOUND))[:, :, None]
 
 
+def initial_weighting_state(model: nn.Module) -> dict[str, torch.Tensor]:
+    """The ``source_weighting.`` entries of ``model``'s state dict, for a model just built
+    (not loaded): the weighting as initialised, whose zero last layer makes the plain mean.
+    Weights trained without source weights join a network with them through these."""
+    return {k: v for k, v in model.state_dict().items() if k.startswith("source_weighting.")}
+
+
 def peak_features(correlation: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Per pixel: how far each group's peak correlation over the valid hypotheses stands above
     its mean, in units of its root mean square (scale-free, so feature magnitudes do not

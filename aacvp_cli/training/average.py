@@ -14,27 +14,21 @@ Usage: ``python -m aacvp_cli.training.average OUT IN1 IN2 ... [--weights W1 W2 .
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
 import torch
 
-from aacvp_cli.config import LEGACY_NETWORK, NetworkConfig
 from aacvp_cli.errors import InputError
 from aacvp_cli.network.checkpoint import (
-    FORMAT,
     file_sha256,
     model_from_payload,
     read_checkpoint,
     save_checkpoint,
 )
 from aacvp_cli.network.model import AACVPMVSNet
-
-
-def _config(payload: dict, path: Path) -> dict:
-    if not (isinstance(payload, dict) and payload.get("format") == FORMAT):
-        raise InputError(f"{path} is not an aacvp checkpoint; average only files of this tool.")
-    return {**LEGACY_NETWORK, **payload["config"]}
+from aacvp_cli.network.source_weights import initial_weighting_state
 
 
 def average_states(states: list[dict], weights: list[float]) -> dict:
@@ -61,22 +55,20 @@ def average_checkpoints(paths: list[Path], out: Path, weights: list[float] | Non
     if len(weights) != len(paths) or min(weights) < 0 or sum(weights) <= 0:
         raise InputError("Give one non-negative weight per checkpoint, not all zero.")
     weights = [w / sum(weights) for w in weights]
-    payloads = [read_checkpoint(p) for p in paths]
-    configs = [_config(p, path) for p, path in zip(payloads, paths, strict=True)]
-    target = dict(configs[0])
-    target["source_weights"] = any(c.get("source_weights", False) for c in configs)
-    model = AACVPMVSNet(NetworkConfig(**target))
+    models = [model_from_payload(read_checkpoint(p), p) for p in paths]
+    source_weights = any(m.config.source_weights for m in models)
+    target = dataclasses.replace(models[0].config, source_weights=source_weights)
+    averaged = AACVPMVSNet(target)
     states = []
-    for payload, config, path in zip(payloads, configs, paths, strict=True):
-        if {**config, "source_weights": target["source_weights"]} != target:
-            raise InputError(f"{path} holds another network ({config}); average one network.")
-        state = dict(payload["state_dict"])
-        if not config.get("source_weights", False) and target["source_weights"]:
-            fresh = model.state_dict()  # the weighting's zero-initialised layers: the plain mean
-            state.update({k: v for k, v in fresh.items() if k not in state})
+    for model, path in zip(models, paths, strict=True):
+        if dataclasses.replace(model.config, source_weights=source_weights) != target:
+            raise InputError(f"{path} holds another network ({model.config.to_dict()}); "
+                             "average one network.")
+        state = model.state_dict()
+        if source_weights and not model.config.source_weights:
+            state.update(initial_weighting_state(averaged))  # the plain mean
         states.append(state)
-    payload = {"format": FORMAT, "config": target, "state_dict": average_states(states, weights)}
-    averaged = model_from_payload(payload, out)
+    averaged.load_state_dict(average_states(states, weights))
     record = {"averaged": [str(p) for p in paths], "average_weights": weights}
     save_checkpoint(out, averaged, record)
     return {**record, "sha256": file_sha256(out), "path": str(out)}

@@ -38,6 +38,7 @@ from aacvp_cli.network.checkpoint import model_from_payload, read_checkpoint, sa
 from aacvp_cli.network.fast_inference import resolve_precision
 from aacvp_cli.network.hypotheses import far_end_beyond
 from aacvp_cli.network.model import AACVPMVSNet
+from aacvp_cli.network.source_weights import initial_weighting_state
 from aacvp_cli.training.config import TrainConfig, resolve_layout
 from aacvp_cli.training.losses import (
     depth_metrics,
@@ -172,8 +173,7 @@ class Trainer:
                           if k.startswith("regularizer.")})
         if self.cfg.network.source_weights and not model.config.source_weights:
             # the new weighting keeps its zero last layer: the plain mean the file was made with
-            state.update({k: v for k, v in self.model.state_dict().items()
-                          if k.startswith("source_weighting.")})
+            state.update(initial_weighting_state(self.model))
         self.model.load_state_dict(state)
         self.init_iterations = int(payload.get("iteration") or 0) + int(
             payload.get("init_iterations") or 0)

@@ -8,10 +8,11 @@ with AbsRel 0.18 (``benchmarks/bench_overfit.py --iterations 120 --size 48x32``,
 ``benchmarks/results_overfit.md``, session 17), so this test fails on a recipe that cannot
 fit. 48 x 32 keeps it under a minute on two AVX2 cores in fp32 (64 x 48 took 69 s in CI); at
 fewer iterations the eval-mode BatchNorm statistics have not settled on the shipped recipe.
-It trains in fp32 on every CPU: bf16 steps are not reproducible from run to run on a CPU
-with native bf16, and on the avx512_bf16 EPYC of session 25 one bf16 run in five stalled
-(loss 19.6 -> 4.15, where the others reach 0.34-0.36), so a bf16 check would fail at random
-rather than on a recipe that cannot fit; fp32 gives the same losses every run (0.339).
+It trains in fp32 on every CPU, so that it judges the recipe and not a CPU's bf16 kernels: on
+the avx512_bf16 EPYC of session 25 bf16 runs were not reproducible and one in five stalled
+(loss 19.6 -> 4.15), which session 26 traced to oneDNN's wrong bf16 weight gradient on
+depth-2 volumes (now repaired by ``guarded_conv3d``: 19.638 -> 0.338 in four bf16 runs of
+four); fp32 gives the same losses every run (0.339).
 """
 
 from __future__ import annotations
