@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from aacvp_cli import __version__
+from aacvp_cli.allocator import keep_freed_memory
 from aacvp_cli.cli.console import setup_logging, state
 
 EPILOG = (
@@ -65,6 +66,7 @@ def main_callback(
     """Global options; see each command's --help."""
     state.verbosity, state.quiet, state.debug = verbose, quiet, debug
     setup_logging(verbose, quiet)
+    keep_freed_memory()
 
 
 def _register_all() -> None:

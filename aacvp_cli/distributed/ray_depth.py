@@ -130,6 +130,7 @@ class DepthWorker:
                           f"run folder {out_dir} must be on storage every worker sees")
 
     def _setup(self, project, images, out_dir, weights, config, levels, digest, bad_images):
+        from aacvp_cli.allocator import keep_freed_memory
         from aacvp_cli.inference.engine import load_inference_model, resolve_device, set_threads
         from aacvp_cli.inference.runner import DepthRunner, RunContext
         from aacvp_cli.io.layout import OutputLayout
@@ -143,6 +144,7 @@ class DepthWorker:
                            check_images=False)
         self.entries = {e.name: e for e in read_views_json(layout.views_json).references}
         set_threads(config.threads)
+        keep_freed_memory()
         device = resolve_device(config.device)
         model = load_inference_model(Path(weights), device, config.precision)
         self.collector = _Collector()

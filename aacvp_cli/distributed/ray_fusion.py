@@ -22,9 +22,11 @@ MAX_REFS_PER_CLUSTER = 500
 def _fuse_part(task: dict):
     import torch
 
+    from aacvp_cli.allocator import keep_freed_memory
     from aacvp_cli.fusion.fuse import run_fusion
 
     torch.set_num_threads(max(1, int(task.pop("threads"))))
+    keep_freed_memory()
     return run_fusion(**task)
 
 
