@@ -12,9 +12,8 @@ time, for 20-32 % more peak memory (``benchmarks/results_allocator.md``).
 the heap, whose free blocks are reused) and raises the trim threshold to its largest value, so
 the heap is handed back only when more than 2 GB of it is free at its top. The process keeps its
 high-water mark until it exits, and that mark is higher: a heap cannot hand back the gaps
-between its blocks. Elsewhere (no glibc: macOS,
-Windows, musl) it does nothing. ``AACVP_MALLOC=system`` keeps glibc's own policy (for
-measuring the difference).
+between its blocks. Elsewhere (no glibc: macOS, Windows, musl) it does nothing.
+``AACVP_MALLOC=system`` keeps glibc's own policy (for measuring the difference).
 """
 
 from __future__ import annotations

@@ -35,7 +35,6 @@ POLICIES = ("system", "keep")
 TRAIN_CASES = {"train:160x128:4": ((160, 128), 4, Path("cache/bench_train")),
                "train:320x256:2": ((320, 256), 2, Path("cache/bench_train320"))}
 VIEW_CASES = ("view:640x480", "view:1600x1200")
-SCENES = 6
 
 
 def usage() -> dict:
@@ -46,19 +45,10 @@ def usage() -> dict:
 
 def train_case(name: str, steps: int) -> dict:
     import torch
-
-    from aacvp_cli.data.datasets import cache_scene
-    from aacvp_cli.network.checkpoint import DEFAULT_WEIGHTS
-    from aacvp_cli.training.train import TrainConfig, Trainer
+    from bench_train import bench_trainer
 
     size, batch, cache = TRAIN_CASES[name]
-    for seed in range(SCENES):
-        cache_scene(cache, seed, 8, size)
-    cfg = TrainConfig(out_dir=Path("/tmp/aacvp_bench_allocator"), cache_dir=cache,
-                      iterations=10**6, batch_size=batch, lr=2.5e-4, size=size,
-                      precision="auto", init_weights=DEFAULT_WEIGHTS)
-    trainer = Trainer(cfg)
-    trainer.refresh_scenes()
+    trainer = bench_trainer("auto", batch=batch, size=size, cache=cache)
     for _ in range(2):
         trainer.step()
     before, start = usage(), time.perf_counter()

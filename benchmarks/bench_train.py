@@ -38,15 +38,23 @@ BATCH = 4
 LAYOUTS = ("ncdhw", "volumes", "all")
 
 
-def case(precision: str, layout: str, steps: int) -> dict:
-    """Median seconds of ``steps`` training iterations (after two warm-up iterations)."""
+def bench_trainer(precision: str, layout: str = "auto", batch: int = BATCH, lr: float = 2.5e-4,
+                  size: tuple[int, int] = (160, 128), cache: Path = CACHE) -> Trainer:
+    """A trainer from the shipped weights on ``SCENES`` clutter scenes of ``size``, generated
+    once into ``cache``; ready to step."""
     for seed in range(SCENES):
-        cache_scene(CACHE, seed, 8, (160, 128))
-    cfg = TrainConfig(out_dir=Path("/tmp/aacvp_bench_train"), cache_dir=CACHE,
-                      iterations=10**6, batch_size=BATCH, lr=2.5e-4, precision=precision,
+        cache_scene(cache, seed, 8, size)
+    cfg = TrainConfig(out_dir=Path("/tmp/aacvp_bench_train"), cache_dir=cache,
+                      iterations=10**6, batch_size=batch, lr=lr, size=size, precision=precision,
                       init_weights=DEFAULT_WEIGHTS, layout=layout)
     trainer = Trainer(cfg)
     trainer.refresh_scenes()
+    return trainer
+
+
+def case(precision: str, layout: str, steps: int) -> dict:
+    """Median seconds of ``steps`` training iterations (after two warm-up iterations)."""
+    trainer = bench_trainer(precision, layout)
     seconds = [trainer.step()["seconds"] for _ in range(steps + 2)][2:]
     return {"median": statistics.median(seconds), "min": min(seconds)}
 
@@ -59,13 +67,7 @@ def interleaved(precision: str, steps: int, adapt: bool = False) -> str:
     batch, lr = (2, 1e-4) if adapt else (BATCH, 2.5e-4)
     trainers = {}
     for layout in LAYOUTS:
-        for seed in range(SCENES):
-            cache_scene(CACHE, seed, 8, (160, 128))
-        cfg = TrainConfig(out_dir=Path("/tmp/aacvp_bench_train"), cache_dir=CACHE,
-                          iterations=10**6, batch_size=batch, lr=lr, precision=precision,
-                          init_weights=DEFAULT_WEIGHTS, layout=layout)
-        trainers[layout] = Trainer(cfg)
-        trainers[layout].refresh_scenes()
+        trainers[layout] = bench_trainer(precision, layout, batch, lr)
     seconds = {layout: [] for layout in LAYOUTS}
     for step in range(steps + 1):
         for layout, trainer in trainers.items():
