@@ -57,6 +57,7 @@ def test_cli_applies_the_policy():
     code = ("from typer.testing import CliRunner; from aacvp_cli.cli.app import app; "
             "import aacvp_cli.allocator as a; r = CliRunner().invoke(app, ['views', '--help']); "
             "print(r.exit_code, a._applied)")
+    env = {k: v for k, v in os.environ.items() if k != "AACVP_MALLOC"}
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          check=True)
+                          check=True, env=env)
     assert done.stdout.split()[-2:] == ["0", "True"]
