@@ -4,7 +4,7 @@ For each checkpoint: held-out synthetic scenes (``aacvp synth`` seeds from 2,000
 ``reconstruct --no-fuse`` then ``eval depth``: AbsRel and share within 1 %, and the
 confidence's sparsification gain; AbsRel and within 1 % again on the pixels that at least two
 of the sources see, the ones a plane sweep can match: ``error_breakdown.py``), and the
-label-free sparse check (``eval sparse``) of the chosen projects, every image unless
+label-free sparse check (``eval sparse``, 4 digits) of the chosen projects, every image unless
 ``--refs-per-project`` limits it (spread references).
 Extra ``reconstruct`` options (``--levels 3`` say) go after ``--``. Prints a Markdown table.
 
@@ -59,7 +59,9 @@ def main() -> None:
     argv = argv[: argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("weights", nargs="+", type=Path)
-    parser.add_argument("--projects", nargs="*", default=[])
+    parser.add_argument("--projects", nargs="*", default=[],
+                        help="names under --data, or paths to other projects (such as "
+                             "mixed_lighting.py's copies)")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--synth-scenes", type=int, default=4)
     parser.add_argument("--synth-family", default="clutter", choices=("clutter", "object"),
@@ -79,7 +81,8 @@ def main() -> None:
     label = "synthetic" if family == "clutter" else f"synthetic {family}"
     header = ["weights", f"{label} AbsRel", f"{label} within 1 %",
               "seen by >= 2 sources: AbsRel / within 1 %", "confidence gain"]
-    header += [f"{p} within 1 %" for p in args.projects]
+    projects = [Path(p) if "/" in p else args.data / p for p in args.projects]
+    header += [f"{p.name} within 1 %" for p in projects]
     print(f"reconstruct options: {' '.join(extra) or 'defaults'}")
     print("| " + " | ".join(header) + " | seconds |")
     print("|" + "---|" * (len(header) + 1))
@@ -104,8 +107,8 @@ def main() -> None:
                       f"{seen.mean():.4f} / {(seen < 0.01).mean():.3f}", f"{gain:.3f}"]
         else:
             cells += ["", "", "", ""]
-        for name in args.projects:
-            project = args.data / name
+        for project in projects:
+            name = project.name
             run = args.work / tag / name
             refs = []
             if name in limits:
@@ -114,7 +117,7 @@ def main() -> None:
                 *refs, *extra)
             skip = ["--skip-missing"] if refs else []
             report = json.loads(cli("eval", "sparse", project, run, "--json", *skip))
-            cells.append(f"{report['overall']['within_1pct']:.3f}")
+            cells.append(f"{report['overall']['within_1pct']:.4f}")
         print("| " + " | ".join(cells) + f" | {time.monotonic() - start:.0f} |", flush=True)
 
 

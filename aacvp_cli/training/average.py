@@ -6,7 +6,10 @@ tensor of the state dict is averaged with the given weights (BatchNorm running s
 included); integer tensors (``num_batches_tracked``) take the largest value. The configs must
 agree, except that a file without learned source weights (``source_weights: false``) joins a
 run with them as the network those weights start from: its missing weighting layers are the
-zero-initialised ones (``network/source_weights.py``: the plain mean).
+zero-initialised ones (``network/source_weights.py``: the plain mean). The file records its
+inputs (paths, sha256, weights) and, as ``init_iterations``, the longest training history among
+them (a checkpoint's ``iteration`` plus its own ``init_iterations``), so a run started from the
+average with ``--init`` logs how much training it builds on.
 
 Usage: ``python -m aacvp_cli.training.average OUT IN1 IN2 ... [--weights W1 W2 ...]``.
 """
@@ -55,7 +58,8 @@ def average_checkpoints(paths: list[Path], out: Path, weights: list[float] | Non
     if len(weights) != len(paths) or min(weights) < 0 or sum(weights) <= 0:
         raise InputError("Give one non-negative weight per checkpoint, not all zero.")
     weights = [w / sum(weights) for w in weights]
-    models = [model_from_payload(read_checkpoint(p), p) for p in paths]
+    payloads = [read_checkpoint(p) for p in paths]
+    models = [model_from_payload(payload, p) for payload, p in zip(payloads, paths, strict=True)]
     source_weights = any(m.config.source_weights for m in models)
     target = dataclasses.replace(models[0].config, source_weights=source_weights)
     averaged = AACVPMVSNet(target)
@@ -69,7 +73,10 @@ def average_checkpoints(paths: list[Path], out: Path, weights: list[float] | Non
             state.update(initial_weighting_state(averaged))  # the plain mean
         states.append(state)
     averaged.load_state_dict(average_states(states, weights))
-    record = {"averaged": [str(p) for p in paths], "average_weights": weights}
+    history = max(int(q.get("iteration") or 0) + int(q.get("init_iterations") or 0)
+                  for q in payloads)
+    record = {"averaged": [str(p) for p in paths], "average_weights": weights,
+              "averaged_sha256": [file_sha256(p) for p in paths], "init_iterations": history}
     save_checkpoint(out, averaged, record)
     return {**record, "sha256": file_sha256(out), "path": str(out)}
 

@@ -2,7 +2,8 @@
 
 Usage: ``python -m aacvp_cli.training.ship runs/synth_v1/best.pt [OUT]``; OUT defaults to the
 package's default weights. The optimizer state is dropped; the iteration, the validation
-metrics and the training config are kept so the model card can be checked against the file.
+metrics and the training config are kept so the model card can be checked against the file, and
+a weight average keeps its record of inputs (``training/average.py``).
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ def ship(checkpoint: Path, out: Path = DEFAULT_WEIGHTS) -> dict:
     model = model_from_payload(payload, Path(checkpoint))
     keys = ("iteration", "init_iterations", "metrics", "train_config")
     extra = {key: payload.get(key) for key in keys}
+    extra.update({key: payload[key] for key in ("averaged", "average_weights", "averaged_sha256")
+                  if key in payload})
     save_checkpoint(out, model, extra)
     return {**{k: extra[k] for k in keys[:3]}, "sha256": file_sha256(out), "path": str(out)}
 

@@ -10,7 +10,7 @@ from aacvp_cli.network.model import AACVPMVSNet
 from aacvp_cli.training.average import average_checkpoints, main
 
 
-def _saved(path, config: NetworkConfig, seed: int):
+def _saved(path, config: NetworkConfig, seed: int, extra: dict | None = None):
     torch.manual_seed(seed)
     model = AACVPMVSNet(config)
     for name, buffer in model.named_buffers():  # distinct BatchNorm statistics per file
@@ -18,7 +18,7 @@ def _saved(path, config: NetworkConfig, seed: int):
             buffer.uniform_(0.5, 1.5)
         elif name.endswith("num_batches_tracked"):
             buffer.fill_(seed)
-    save_checkpoint(path, model)
+    save_checkpoint(path, model, extra)
     return model.state_dict()
 
 
@@ -36,6 +36,18 @@ def test_the_average_is_the_weighted_mean_of_every_tensor(tmp_path):
         else:  # the step counters take the larger
             assert torch.equal(mean[key], torch.maximum(value, b[key])), key
     assert not torch.equal(mean["features.convs.0.weight"], a["features.convs.0.weight"])
+
+
+def test_the_average_records_its_inputs_and_the_longest_history(tmp_path):
+    from aacvp_cli.network.checkpoint import file_sha256, read_checkpoint
+
+    _saved(tmp_path / "a.pt", NetworkConfig(), 1, {"iteration": 175, "init_iterations": 8992})
+    _saved(tmp_path / "b.pt", NetworkConfig(), 2)  # a file without history (a soup, say)
+    average_checkpoints([tmp_path / "a.pt", tmp_path / "b.pt"], tmp_path / "m.pt")
+    payload = read_checkpoint(tmp_path / "m.pt")
+    assert payload["init_iterations"] == 175 + 8992
+    assert payload["averaged_sha256"] == [file_sha256(tmp_path / "a.pt"),
+                                          file_sha256(tmp_path / "b.pt")]
 
 
 def test_a_file_averaged_with_itself_is_unchanged(tmp_path):

@@ -30,3 +30,15 @@ def test_ship_keeps_the_model_and_the_record_drops_the_optimizer(tmp_path, monke
     expected = model.state_dict()
     for key, value in load_model(out).state_dict().items():
         assert torch.equal(value, expected[key]), key
+
+
+def test_ship_keeps_a_weight_average_record(tmp_path):
+    torch.set_num_threads(1)
+    source, out = tmp_path / "soup.pt", tmp_path / "shipped.pt"
+    extra = {"averaged": ["a.pt", "b.pt"], "average_weights": [0.5, 0.5],
+             "averaged_sha256": ["1" * 64, "2" * 64], "init_iterations": 9167}
+    save_checkpoint(source, random_model(seed=3), extra)
+    ship_module.ship(source, out)
+    shipped = read_checkpoint(out)
+    assert {k: shipped[k] for k in extra} == extra
+    assert shipped["iteration"] is None  # an average has no iteration of its own
