@@ -19,6 +19,9 @@ SCENES the ``aacvp synth`` projects with ``gt_depth/``): every reference of each
 "contribution" is the share of the total absolute relative error from those pixels.
 
     python benchmarks/error_breakdown.py RUN SCENES [RUN SCENES ...]
+
+SCENES may also be one project with ``gt_depth/`` (PFM or 16-bit PNG, as ``make demo``'s
+``sample_data/synthetic_room``), RUN then its run folder.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from aacvp_cli.data.gt_depth import read_gt_depth
 from aacvp_cli.evaluation.maps import read_depth
 from aacvp_cli.geometry.visibility import visible_count
 from aacvp_cli.scene.ranges import range_position
@@ -66,14 +70,19 @@ def collect(run: Path, scenes: Path, every_view: bool = False) -> dict[str, np.n
     (and, with ``every_view``, visible_any: how many of the scene's other views see it)."""
     parts: dict[str, list[np.ndarray]] = {"rel": [], "visible": [], "position": [], "edge": [],
                                           "predicted": [], "visible_any": []}
-    for scene in sorted(p for p in scenes.glob("scene_*") if (run / p.name).is_dir()):
-        views = json.loads((run / scene.name / "views.json").read_text())
+    if (scenes / "gt_depth").is_dir():  # one project (sample_data/synthetic_room): RUN is its run
+        pairs = [(scenes, run)]
+    else:
+        pairs = [(p, run / p.name) for p in sorted(scenes.glob("scene_*"))
+                 if (run / p.name).is_dir()]
+    for scene, scene_run in pairs:
+        views = json.loads((scene_run / "views.json").read_text())
         rec = pycolmap.Reconstruction(str(scene / "sparse" / "0"))
         by_name = {im.name: im for im in rec.images.values()}
-        truth = {name: read_depth(scene / "gt_depth" / f"{name}.pfm") for name in by_name}
+        truth = {name: read_gt_depth(scene, name) for name in by_name}
         for ref in views["references"]:
             name = ref["name"]
-            pred_file = run / scene.name / "depth" / f"{name}.pfm"
+            pred_file = scene_run / "depth" / f"{name}.pfm"
             if not pred_file.is_file():
                 continue
             gt, pred = truth[name], read_depth(pred_file)
