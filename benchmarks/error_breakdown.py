@@ -12,6 +12,9 @@ SCENES the ``aacvp synth`` projects with ``gt_depth/``): every reference of each
 - depth position: where the true depth sits in the reference's depth range, in inverse depth
   (0 = near end, 1 = far end), as the coarse planes are placed;
 - distance to a depth edge: pixels to the nearest jump of more than 10 % in true depth;
+- motion per 1 %: how many pixels the reference pixel's point moves, in the source that sees
+  it with the widest parallax, when its depth grows by 1 % (``geometry.visibility``): within
+  1 % needs matching finer than that; under a quarter pixel, triangulation itself is the limit;
 - bias by depth position: for the pixels two or more sources see, where the predicted depth
   sits in the range against where the true one does (median of the signed difference, in
   the same 0-1 inverse-depth units; negative = predicted nearer than true).
@@ -36,7 +39,7 @@ import pycolmap
 
 from aacvp_cli.data.gt_depth import read_gt_depth
 from aacvp_cli.evaluation.maps import read_depth
-from aacvp_cli.geometry.visibility import visible_count
+from aacvp_cli.geometry.visibility import motion_per_percent, visible_count
 from aacvp_cli.scene.ranges import range_position
 
 EDGE_JUMP = 0.10
@@ -69,7 +72,7 @@ def collect(run: Path, scenes: Path, every_view: bool = False) -> dict[str, np.n
     """Per pixel with truth and prediction: rel (relative error), visible, position, edge
     (and, with ``every_view``, visible_any: how many of the scene's other views see it)."""
     parts: dict[str, list[np.ndarray]] = {"rel": [], "visible": [], "position": [], "edge": [],
-                                          "predicted": [], "visible_any": []}
+                                          "predicted": [], "visible_any": [], "motion": []}
     if (scenes / "gt_depth").is_dir():  # one project (sample_data/synthetic_room): RUN is its run
         pairs = [(scenes, run)]
     else:
@@ -97,6 +100,7 @@ def collect(run: Path, scenes: Path, every_view: bool = False) -> dict[str, np.n
             safe = np.maximum(gt, 1e-9)
             parts["rel"].append((np.abs(pred - gt) / safe)[ok])
             parts["visible"].append(visible_count(gt, K, T, sources)[ok])
+            parts["motion"].append(motion_per_percent(gt, K, T, sources)[ok])
             if every_view:
                 others = [(truth[n], *_camera(by_name[n], rec)) for n in by_name if n != name]
                 parts["visible_any"].append(visible_count(gt, K, T, others)[ok])
@@ -139,6 +143,11 @@ def main() -> None:
               _ranges(pos, [-np.inf, 0.2, 0.4, 0.6, 0.8, np.inf]))
         table("pixels to a depth edge", rel,
               _ranges(d["edge"], [0, 2, 4, 8, 16, 32, np.inf]))
+        motion = d["motion"]
+        table("pixels a 1 % deeper point moves in the best seeing source", rel,
+              [("no source sees it", motion == 0)]
+              + [(label, mask & (motion > 0))
+                 for label, mask in _ranges(motion, [0, 0.1, 0.25, 0.5, 1, 2, np.inf])])
         seen = d["visible"] >= 2
         bias_table(pos[seen], d["predicted"][seen],
                    _ranges(pos[seen], [-np.inf, 0.2, 0.4, 0.6, 0.8, np.inf]))

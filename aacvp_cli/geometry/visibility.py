@@ -53,3 +53,30 @@ def visible_count(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
     for src_depth, src_K, src_pose in sources:
         count += seen_by(depth, K, cam_from_world, src_depth, src_K, src_pose, tolerance)
     return count
+
+
+def motion_per_percent(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                       sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                       tolerance: float = VISIBLE_TOLERANCE) -> np.ndarray:
+    """(H, W) float: how far, in pixels, the reference pixel's point moves in the source that
+    sees it best when its depth grows by 1 % (the largest such motion over the ``sources``
+    that see it, each ``(depth, K, cam_from_world)``); 0 where no source sees it.
+
+    A plane sweep places a pixel within 1 % only if it matches to better than this motion:
+    below a quarter of a pixel, within 1 % asks for sub-quarter-pixel matching.
+    """
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    uv = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], axis=1).astype(np.float64)
+    z_ref = depth.ravel().astype(np.float64)
+    world_from_ref = np.linalg.inv(cam_from_world)
+    near = transform(unproject(uv, z_ref, np.asarray(K, np.float64)), world_from_ref)
+    far = transform(unproject(uv, 1.01 * z_ref, np.asarray(K, np.float64)), world_from_ref)
+    best = np.zeros(h * w)
+    for src_depth, src_K, src_pose in sources:
+        seen = seen_by(depth, K, cam_from_world, src_depth, src_K, src_pose, tolerance).ravel()
+        a, _ = world_to_pixels(near, src_K, src_pose)
+        b, _ = world_to_pixels(far, src_K, src_pose)
+        motion = np.nan_to_num(np.linalg.norm(b - a, axis=1))
+        best = np.where(seen, np.maximum(best, motion), best)
+    return best.reshape(h, w)

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from aacvp_cli.geometry.visibility import seen_by, visible_count
+from aacvp_cli.geometry.visibility import motion_per_percent, seen_by, visible_count
 
 K = np.array([[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]])
 H, W = 48, 64
@@ -49,3 +49,15 @@ def test_visible_count_adds_the_sources():
     count = visible_count(depth, K, _pose(), sources)
     assert count[:, 20:44].min() == 3  # the middle columns: every source
     assert (count[:, :20] == 2).all() and (count[:, 44:] == 2).all()
+
+
+def test_motion_per_percent_is_the_disparity_change_of_the_widest_seeing_baseline():
+    # plane at z = 2: a source at baseline b sees disparity f b / z; 1 % deeper moves the
+    # point by f b / z * (1 - 1 / 1.01) pixels. The 0.8 source is the widest where it sees.
+    depth = np.full((H, W), 2.0)
+    sources = [(depth, K, _pose(0.2)), (depth, K, _pose(0.8))]
+    motion = motion_per_percent(depth, K, _pose(), sources)
+    wide, narrow = (50.0 * b / 2.0 * (1 - 1 / 1.01) for b in (0.8, 0.2))
+    np.testing.assert_allclose(motion[:, 20:], wide, rtol=1e-6)
+    np.testing.assert_allclose(motion[:, 5:20], narrow, rtol=1e-6)  # only the 0.2 one sees them
+    assert (motion[:, :5] == 0).all()  # columns no source sees
