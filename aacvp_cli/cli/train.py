@@ -149,7 +149,11 @@ def train_command(
                     mvsnet)
     result = run_training(cfg, data, resume, threads, progress=lambda stage: _bar(iterations),
                           status=console.status, on_note=console.print)
-    console.print(f"best checkpoint: {result.best}\nloss curve: {result.curve}")
+    if result.best.is_file():
+        console.print(f"best checkpoint: {result.best}\nloss curve: {result.curve}")
+    else:  # stopped (--max-minutes) before the first validation: no best.pt yet
+        console.print(f"no validation ran yet (--val-every); last checkpoint: "
+                      f"{result.best.with_name('last.pt')}\nloss curve: {result.curve}")
 
 
 @contextmanager

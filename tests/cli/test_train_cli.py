@@ -32,6 +32,33 @@ def test_recipe_options_reach_the_training_config(tmp_path, monkeypatch):
     assert cfg.network.source_weights
 
 
+@pytest.mark.parametrize("validated", [True, False])
+def test_the_summary_names_best_pt_only_when_a_validation_wrote_it(tmp_path, monkeypatch,
+                                                                    validated):
+    from aacvp_cli.training import train as train_module
+
+    def fake_train(cfg, resume=False, on_step=None, min_scenes=8):
+        out = Path(cfg.out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train_log.csv").write_text(
+            "iteration,kind,loss,lr,seconds,abs_rel,within_1pct,scenes\n1,train,1.0,0.001,0.5,,,1\n")
+        (out / "last.pt").write_bytes(b"")
+        if validated:
+            (out / "best.pt").write_bytes(b"")
+        return out / "best.pt"
+
+    monkeypatch.setattr(train_module, "train", fake_train)
+    result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
+                 "--device", "cpu", "--max-minutes", "0.1")
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    if validated:
+        assert f"best checkpoint: {tmp_path / 'run' / 'best.pt'}" in text
+    else:
+        assert "best checkpoint" not in text
+        assert "no validation ran yet" in text and "last.pt" in text
+
+
 def test_negative_weights_are_refused(tmp_path):
     result = run("train", "--out", tmp_path / "run", "--coarse-ce", "-1")
     assert result.exit_code == 2
