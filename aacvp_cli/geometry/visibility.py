@@ -19,20 +19,24 @@ from aacvp_cli.geometry.camera import transform, unproject, world_to_pixels
 VISIBLE_TOLERANCE = 0.03
 
 
-def seen_by(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
-            src_depth: np.ndarray, src_K: np.ndarray, src_cam_from_world: np.ndarray,
-            tolerance: float = VISIBLE_TOLERANCE) -> np.ndarray:
-    """(H, W) bool: the reference pixel's true surface point is visible in the source.
-
-    Shapes: depth (H, W) of the reference, K (3, 3); src_depth (Hs, Ws), src_K (3, 3).
-    Pixels without depth (0) are never seen.
-    """
+def _lift(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+          scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """World points (H * W, 3) of every reference pixel at ``scale`` times its depth, and
+    those depths (H * W,) float64 (pixel centres at ``u + 0.5``)."""
     h, w = depth.shape
     v, u = np.mgrid[0:h, 0:w]
     uv = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], axis=1).astype(np.float64)
-    z_ref = depth.ravel().astype(np.float64)
+    z_ref = scale * depth.ravel().astype(np.float64)
     world = transform(unproject(uv, z_ref, np.asarray(K, np.float64)),
                       np.linalg.inv(cam_from_world))
+    return world, z_ref
+
+
+def _seen_from(world: np.ndarray, z_ref: np.ndarray, src_depth: np.ndarray,
+               src_K: np.ndarray, src_cam_from_world: np.ndarray,
+               tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) bool: the lifted points ``world`` (N, 3) with reference depths ``z_ref`` land on the
+    source's true surface; and their (N, 2) source pixels."""
     pix, z = world_to_pixels(world, src_K, src_cam_from_world)
     hs, ws = src_depth.shape
     with np.errstate(invalid="ignore"):
@@ -42,7 +46,20 @@ def seen_by(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
     row = np.clip(np.floor(np.nan_to_num(pix[:, 1])), 0, hs - 1).astype(np.int64)
     surface = src_depth[row, col].astype(np.float64)
     seen = inside & (z_ref > 0) & (surface > 0) & (np.abs(surface - z) <= tolerance * z)
-    return seen.reshape(h, w)
+    return seen, pix
+
+
+def seen_by(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+            src_depth: np.ndarray, src_K: np.ndarray, src_cam_from_world: np.ndarray,
+            tolerance: float = VISIBLE_TOLERANCE) -> np.ndarray:
+    """(H, W) bool: the reference pixel's true surface point is visible in the source.
+
+    Shapes: depth (H, W) of the reference, K (3, 3); src_depth (Hs, Ws), src_K (3, 3).
+    Pixels without depth (0) are never seen.
+    """
+    world, z_ref = _lift(depth, K, cam_from_world)
+    seen, _ = _seen_from(world, z_ref, src_depth, src_K, src_cam_from_world, tolerance)
+    return seen.reshape(depth.shape)
 
 
 def visible_count(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
@@ -65,18 +82,12 @@ def motion_per_percent(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndar
     A plane sweep places a pixel within 1 % only if it matches to better than this motion:
     below a quarter of a pixel, within 1 % asks for sub-quarter-pixel matching.
     """
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w]
-    uv = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], axis=1).astype(np.float64)
-    z_ref = depth.ravel().astype(np.float64)
-    world_from_ref = np.linalg.inv(cam_from_world)
-    near = transform(unproject(uv, z_ref, np.asarray(K, np.float64)), world_from_ref)
-    far = transform(unproject(uv, 1.01 * z_ref, np.asarray(K, np.float64)), world_from_ref)
-    best = np.zeros(h * w)
+    near, z_ref = _lift(depth, K, cam_from_world)
+    far, _ = _lift(depth, K, cam_from_world, scale=1.01)
+    best = np.zeros(len(z_ref))
     for src_depth, src_K, src_pose in sources:
-        seen = seen_by(depth, K, cam_from_world, src_depth, src_K, src_pose, tolerance).ravel()
-        a, _ = world_to_pixels(near, src_K, src_pose)
+        seen, a = _seen_from(near, z_ref, src_depth, src_K, src_pose, tolerance)
         b, _ = world_to_pixels(far, src_K, src_pose)
         motion = np.nan_to_num(np.linalg.norm(b - a, axis=1))
         best = np.where(seen, np.maximum(best, motion), best)
-    return best.reshape(h, w)
+    return best.reshape(depth.shape)
