@@ -29,9 +29,9 @@ from aacvp_cli.scene.colmap import load_scene  # noqa: E402
 from aacvp_cli.scene.views import MIN_SCORE, angle_weight, select_sources  # noqa: E402
 
 
-def point_weights(scene, ref: int) -> np.ndarray:
-    """(points of ref, V) angle weight of each of the reference's points in each other view."""
-    centers = np.array([v.center for v in scene.views]).reshape(-1, 3)
+def point_weights(scene, centers: np.ndarray, ref: int) -> np.ndarray:
+    """(points of ref, V) angle weight of each of the reference's points in each other view
+    (centers: (V, 3) camera centres)."""
     rows = [i for i, track in enumerate(scene.tracks) if ref in track]
     weights = np.zeros((len(rows), len(scene.views)))
     for k, i in enumerate(rows):
@@ -95,16 +95,17 @@ def main() -> None:
             scene = load_scene(project)
             truth = {v.name: read_gt_depth(project, v.name) for v in scene.views}
             chosen = {s.ref: s.sources for s in select_sources(scene, args.num_src)}
+            centers = np.array([v.center for v in scene.views]).reshape(-1, 3)
             for ref, view in enumerate(scene.views):
-                picks = {"score (today)": chosen[ref],
-                         "coverage greedy": greedy_sources(point_weights(scene, ref), ref,
-                                                           args.num_src)}
                 K, T = camera(view)
-                picks["oracle (true depth)"] = oracle_sources(scene, truth, ref, args.num_src)
+                gt = truth[view.name]
+                weights = point_weights(scene, centers, ref)
+                picks = {"score (today)": chosen[ref],
+                         "coverage greedy": greedy_sources(weights, ref, args.num_src),
+                         "oracle (true depth)": oracle_sources(scene, truth, ref, args.num_src)}
                 for label, sources in picks.items():
                     srcs = [(truth[scene.views[s].name], *camera(scene.views[s]))
                             for s in sources]
-                    gt = truth[view.name]
                     counts[label].append(visible_count(gt, K, T, srcs)[gt > 0])
         for label, parts in counts.items():
             c = np.concatenate(parts)
