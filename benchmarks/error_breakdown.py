@@ -39,7 +39,7 @@ import pycolmap
 
 from aacvp_cli.data.gt_depth import read_gt_depth
 from aacvp_cli.evaluation.maps import read_depth
-from aacvp_cli.geometry.visibility import motion_per_percent, visible_count
+from aacvp_cli.geometry.visibility import count_and_motion, visible_count
 from aacvp_cli.scene.ranges import range_position
 
 EDGE_JUMP = 0.10
@@ -99,8 +99,9 @@ def collect(run: Path, scenes: Path, every_view: bool = False) -> dict[str, np.n
             ok = (gt > 0) & (pred > 0)
             safe = np.maximum(gt, 1e-9)
             parts["rel"].append((np.abs(pred - gt) / safe)[ok])
-            parts["visible"].append(visible_count(gt, K, T, sources)[ok])
-            parts["motion"].append(motion_per_percent(gt, K, T, sources)[ok])
+            visible, motion = count_and_motion(gt, K, T, sources)
+            parts["visible"].append(visible[ok])
+            parts["motion"].append(motion[ok])
             if every_view:
                 others = [(truth[n], *_camera(by_name[n], rec)) for n in by_name if n != name]
                 parts["visible_any"].append(visible_count(gt, K, T, others)[ok])

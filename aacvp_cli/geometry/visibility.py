@@ -82,12 +82,22 @@ def motion_per_percent(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndar
     A plane sweep places a pixel within 1 % only if it matches to better than this motion:
     below a quarter of a pixel, within 1 % asks for sub-quarter-pixel matching.
     """
+    return count_and_motion(depth, K, cam_from_world, sources, tolerance)[1]
+
+
+def count_and_motion(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                     sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                     tolerance: float = VISIBLE_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """``visible_count`` (H, W) int and ``motion_per_percent`` (H, W) float in one pass over
+    the sources (each reference pixel lifted once, each source tested once)."""
     near, z_ref = _lift(depth, K, cam_from_world)
     far, _ = _lift(depth, K, cam_from_world, scale=1.01)
+    count = np.zeros(len(z_ref), dtype=np.int32)
     best = np.zeros(len(z_ref))
     for src_depth, src_K, src_pose in sources:
         seen, a = _seen_from(near, z_ref, src_depth, src_K, src_pose, tolerance)
         b, _ = world_to_pixels(far, src_K, src_pose)
         motion = np.nan_to_num(np.linalg.norm(b - a, axis=1))
         best = np.where(seen, np.maximum(best, motion), best)
-    return best.reshape(depth.shape)
+        count += seen
+    return count.reshape(depth.shape), best.reshape(depth.shape)

@@ -2,7 +2,12 @@
 
 import numpy as np
 
-from aacvp_cli.geometry.visibility import motion_per_percent, seen_by, visible_count
+from aacvp_cli.geometry.visibility import (
+    count_and_motion,
+    motion_per_percent,
+    seen_by,
+    visible_count,
+)
 
 K = np.array([[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]])
 H, W = 48, 64
@@ -61,3 +66,13 @@ def test_motion_per_percent_is_the_disparity_change_of_the_widest_seeing_baselin
     np.testing.assert_allclose(motion[:, 20:], wide, rtol=1e-6)
     np.testing.assert_allclose(motion[:, 5:20], narrow, rtol=1e-6)  # only the 0.2 one sees them
     assert (motion[:, :5] == 0).all()  # columns no source sees
+
+
+def test_count_and_motion_equals_the_two_separate_answers():
+    depth = np.full((H, W), 2.0)
+    depth[10:20, 10:30] = 1.5  # a nearer box: hides part of the plane from the sources
+    sources = [(depth, K, _pose(0.2)), (depth, K, _pose(0.8)), (depth, K, _pose(-0.5))]
+    count, motion = count_and_motion(depth, K, _pose(), sources)
+    np.testing.assert_array_equal(count, visible_count(depth, K, _pose(), sources))
+    np.testing.assert_array_equal(motion, motion_per_percent(depth, K, _pose(), sources))
+    assert count.min() < count.max()  # the case has pixels seen by fewer sources
