@@ -147,6 +147,9 @@ def evaluate_depth(
     if Path(pred).is_file() and Path(gt).is_file():
         pred_files = {next(iter(gt_files)): next(iter(pred_files.values()))}
     matched = [n for n in gt_files if n in pred_files]
+    if not matched and (Path(pred) / "gt_depth").is_dir() and (Path(gt) / "depth").is_dir():
+        raise InputError(f"The two folders look swapped: {pred} holds gt_depth/ and {gt} "
+                         f"depth/; the run folder comes first: aacvp eval depth {gt} {pred}")
     if not matched:
         raise InputError(f"None of the {len(pred_files)} predicted maps in {pred} has the name of "
                          f"one of the {len(gt_files)} ground-truth maps in {gt} (e.g. "

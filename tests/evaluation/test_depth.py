@@ -123,3 +123,12 @@ def test_no_matching_names_is_an_input_error(tmp_path, gt_dir):
     with pytest.raises(InputError, match="No depth maps"):
         (tmp_path / "empty").mkdir()
         evaluate_depth(tmp_path / "empty", gt_dir)
+
+
+def test_swapped_run_and_ground_truth_folders_say_so(tmp_path):
+    project, run = tmp_path / "project", tmp_path / "run"
+    write_pfm(project / "gt_depth" / "a.jpg.pfm", _plane())
+    write_pfm(run / "depth" / "a.jpg.pfm", _plane())
+    assert evaluate_depth(run, project).overall.summary()["abs_rel"] < 1e-3  # the right order
+    with pytest.raises(InputError, match="look swapped.*eval depth .*run .*project"):
+        evaluate_depth(project, run)
