@@ -3,7 +3,7 @@
 Builds the trainer of a run's ``train_config.json`` (its ``--init`` weights, its cache and
 real projects), draws BATCHES synthetic and BATCHES real batches alternately, and prints per
 kind the mean loss, the supervised part (sparse points on real batches), the photometric part
-and the gradient norm before clipping (training clips at 10). Prints a Markdown table.
+and the gradient norm before clipping (training clips at ``GRAD_CLIP``). Prints a Markdown table.
 
     python benchmarks/batch_gradients.py runs/s30p/train_config.json [--batches 10]
 """
@@ -25,8 +25,7 @@ sys.path.insert(0, str(REPO))
 
 from aacvp_cli.config import NetworkConfig  # noqa: E402
 from aacvp_cli.training.config import TrainConfig  # noqa: E402
-from aacvp_cli.training.photometric import self_supervised_loss  # noqa: E402
-from aacvp_cli.training.train import Trainer, collate, run_batch  # noqa: E402
+from aacvp_cli.training.train import GRAD_CLIP, Trainer, batch_loss, collate  # noqa: E402
 
 
 def load_config(path: Path, out_dir: Path) -> TrainConfig:
@@ -58,26 +57,22 @@ def main() -> None:
             trainer.cfg = dataclasses.replace(cfg, real_share=1.0 if real else 0.0)
             samples, photometric = trainer.draw_batch()
             batch = collate(samples, trainer.device)
-            out, _, loss, _ = run_batch(trainer.model, batch, trainer.cfg)
-            supervised = float(loss.detach())
-            if photometric:
-                loss = loss + self_supervised_loss(batch, out["depths"][0], cfg.photometric,
-                                                   cfg.smoothness)
+            supervised, loss, _ = batch_loss(trainer.model, batch, trainer.cfg, photometric)
             trainer.model.zero_grad(set_to_none=True)
             loss.backward()
             norm = torch.nn.utils.clip_grad_norm_(trainer.model.parameters(), float("inf"))
             rows["real" if real else "synthetic"].append(
-                (float(loss.detach()), supervised, float(norm)))
+                (float(loss.detach()), float(supervised.detach()), float(norm)))
     print(f"{args.config} (init {cfg.init_weights}, photometric weight {cfg.photometric}), "
           f"{args.batches} batches of {cfg.batch_size} each\n")
     print("| batches | loss | supervised | photometric + smoothness | gradient norm: median "
-          "| mean | share clipped at 10 |")
+          f"| mean | share clipped at {GRAD_CLIP:g} |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for kind, values in rows.items():
         a = np.array(values)
         print(f"| {kind} | {a[:, 0].mean():.3f} | {a[:, 1].mean():.3f} | "
               f"{(a[:, 0] - a[:, 1]).mean():.3f} | {np.median(a[:, 2]):.2f} | "
-              f"{a[:, 2].mean():.2f} | {(a[:, 2] > 10).mean():.2f} |")
+              f"{a[:, 2].mean():.2f} | {(a[:, 2] > GRAD_CLIP).mean():.2f} |")
 
 
 if __name__ == "__main__":

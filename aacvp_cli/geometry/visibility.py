@@ -66,10 +66,11 @@ def visible_count(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
                   sources: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
                   tolerance: float = VISIBLE_TOLERANCE) -> np.ndarray:
     """(H, W) int: how many of ``sources`` (each ``(depth, K, cam_from_world)``) see each pixel."""
-    count = np.zeros(depth.shape, dtype=np.int32)
+    world, z_ref = _lift(depth, K, cam_from_world)
+    count = np.zeros(len(z_ref), dtype=np.int32)
     for src_depth, src_K, src_pose in sources:
-        count += seen_by(depth, K, cam_from_world, src_depth, src_K, src_pose, tolerance)
-    return count
+        count += _seen_from(world, z_ref, src_depth, src_K, src_pose, tolerance)[0]
+    return count.reshape(depth.shape)
 
 
 def motion_per_percent(depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,

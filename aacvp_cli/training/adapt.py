@@ -53,7 +53,7 @@ from aacvp_cli.network.fast_inference import resolve_precision
 from aacvp_cli.scene.model import Scene
 from aacvp_cli.training.config import AdaptConfig, resolve_layout
 from aacvp_cli.training.photometric import self_supervised_loss
-from aacvp_cli.training.train import TrainConfig, collate, run_batch
+from aacvp_cli.training.train import GRAD_CLIP, TrainConfig, collate, run_batch
 
 log = logging.getLogger(__name__)
 #: Held-out points a project needs for the validation to mean something.
@@ -343,7 +343,7 @@ def adapt(project: Path, out_dir: Path, cfg: AdaptConfig, weights: Path | None =
             optimizer.zero_grad(set_to_none=True)
             if loss.requires_grad and torch.isfinite(loss):
                 loss.backward()
-                if torch.isfinite(torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)):
+                if torch.isfinite(torch.nn.utils.clip_grad_norm_(model.parameters(), GRAD_CLIP)):
                     optimizer.step()
             iteration += 1
             info = {"iteration": iteration, "loss": float(loss.detach()), "score": score,

@@ -85,6 +85,10 @@ def sweep_far_end(depth_min: torch.Tensor, depth_max: torch.Tensor, planes: int,
     return torch.tensor(ends, dtype=depth_max.dtype, device=depth_max.device)
 
 
+#: Gradient norm that training and adaptation clip every update to.
+GRAD_CLIP = 10.0
+
+
 def run_batch(model: AACVPMVSNet, batch: dict, cfg: TrainConfig):
     """Forward one batch; returns the model output, the ground-truth pyramid, the loss and
     the per-level losses (finest first)."""
@@ -103,6 +107,19 @@ def run_batch(model: AACVPMVSNet, batch: dict, cfg: TrainConfig):
                                        inverse)
         loss = loss + cfg.coarse_ce * ce
     return out, gt, loss, parts
+
+
+def batch_loss(model: AACVPMVSNet, batch: dict, cfg: TrainConfig, photometric: bool):
+    """A training batch's loss as ``Trainer.step`` minimises it: :func:`run_batch`'s supervised
+    loss plus, on ``photometric`` (real) batches, ``cfg.photometric`` times the photometric
+    consistency with edge-aware smoothness. Returns the supervised loss, the total and the
+    per-level losses (finest first)."""
+    out, _, supervised, parts = run_batch(model, batch, cfg)
+    loss = supervised
+    if photometric:
+        loss = loss + self_supervised_loss(batch, out["depths"][0], cfg.photometric,
+                                           cfg.smoothness)
+    return supervised, loss, parts
 
 
 @torch.no_grad()
@@ -262,10 +279,7 @@ class Trainer:
         samples, photometric = self._pending.result()
         self._prefetch()
         batch = collate(samples, self.device)
-        out, _, loss, parts = run_batch(self.model, batch, self.cfg)
-        if photometric:
-            loss = loss + self_supervised_loss(batch, out["depths"][0], self.cfg.photometric,
-                                               self.cfg.smoothness)
+        _, loss, parts = batch_loss(self.model, batch, self.cfg, photometric)
         self.optimizer.zero_grad(set_to_none=True)
         if not loss.requires_grad:  # no ground truth in any crop (sparse points all outside)
             log.info("no ground truth in the batch at iteration %d: skipped", self.iteration)
@@ -274,7 +288,7 @@ class Trainer:
             log.warning("non-finite loss at iteration %d: batch skipped", self.iteration)
             return self._result(float("nan"), parts, start)
         loss.backward()
-        norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), 10.0)
+        norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), GRAD_CLIP)
         if not torch.isfinite(norm):  # a rare non-finite gradient: skip the update
             log.warning("non-finite gradient at iteration %d: update skipped", self.iteration)
             self.optimizer.zero_grad(set_to_none=True)
