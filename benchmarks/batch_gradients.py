@@ -3,7 +3,8 @@
 Builds the trainer of a run's ``train_config.json`` (its ``--init`` weights, its cache and
 real projects), draws BATCHES synthetic and BATCHES real batches alternately, and prints per
 kind the mean loss, the supervised part (sparse points on real batches), the photometric part
-and the gradient norm before clipping (training clips at ``GRAD_CLIP``). Prints a Markdown table.
+and the gradient norm before clipping (training clips at the run's ``--grad-clip``). Prints a
+Markdown table.
 
     python benchmarks/batch_gradients.py runs/s30p/train_config.json [--batches 10]
 """
@@ -25,7 +26,7 @@ sys.path.insert(0, str(REPO))
 
 from aacvp_cli.config import NetworkConfig  # noqa: E402
 from aacvp_cli.training.config import TrainConfig  # noqa: E402
-from aacvp_cli.training.train import GRAD_CLIP, Trainer, batch_loss, collate  # noqa: E402
+from aacvp_cli.training.train import Trainer, batch_loss, collate  # noqa: E402
 
 
 def load_config(path: Path, out_dir: Path) -> TrainConfig:
@@ -66,13 +67,13 @@ def main() -> None:
     print(f"{args.config} (init {cfg.init_weights}, photometric weight {cfg.photometric}), "
           f"{args.batches} batches of {cfg.batch_size} each\n")
     print("| batches | loss | supervised | photometric + smoothness | gradient norm: median "
-          f"| mean | share clipped at {GRAD_CLIP:g} |")
+          f"| mean | share clipped at {cfg.grad_clip:g} |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for kind, values in rows.items():
         a = np.array(values)
         print(f"| {kind} | {a[:, 0].mean():.3f} | {a[:, 1].mean():.3f} | "
               f"{(a[:, 0] - a[:, 1]).mean():.3f} | {np.median(a[:, 2]):.2f} | "
-              f"{a[:, 2].mean():.2f} | {(a[:, 2] > GRAD_CLIP).mean():.2f} |")
+              f"{a[:, 2].mean():.2f} | {(a[:, 2] > cfg.grad_clip).mean():.2f} |")
 
 
 if __name__ == "__main__":

@@ -97,6 +97,10 @@ def train_command(
         "--coarse-ce", min=0.0, help="Weight of the cross-entropy of the coarse planes' "
         "probabilities against the true depth's plane, added to the depth loss (0: off).")
     ] = TRAIN.coarse_ce,
+    grad_clip: Annotated[float, typer.Option(
+        "--grad-clip", help="Clip every update's gradient to this "
+        "norm (synthetic batches' median norm is about 25 at the shipped weights).")
+    ] = TRAIN.grad_clip,
     far_planes: Annotated[float, typer.Option(
         "--far-planes", help="Let the coarse planes reach this many plane "
         "spacings beyond the far end of each depth range, as `aacvp depth --far-planes` does "
@@ -140,7 +144,7 @@ def train_command(
         max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
         coarse_ce=coarse_ce, min_visible=min_visible, min_visible_from=min_visible_from,
-        far_planes=far_planes, pose_noise=pose_noise, layout=layout,
+        far_planes=far_planes, pose_noise=pose_noise, layout=layout, grad_clip=grad_clip,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
         network=_network(coarse_spacing, level_norms, source_weights),

@@ -51,9 +51,9 @@ from aacvp_cli.network.checkpoint import (
 )
 from aacvp_cli.network.fast_inference import resolve_precision
 from aacvp_cli.scene.model import Scene
-from aacvp_cli.training.config import AdaptConfig, resolve_layout
+from aacvp_cli.training.config import GRAD_CLIP, AdaptConfig, resolve_layout
 from aacvp_cli.training.photometric import self_supervised_loss
-from aacvp_cli.training.train import GRAD_CLIP, TrainConfig, collate, run_batch
+from aacvp_cli.training.train import TrainConfig, collate, run_batch
 
 log = logging.getLogger(__name__)
 #: Held-out points a project needs for the validation to mean something.

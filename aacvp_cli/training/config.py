@@ -19,6 +19,8 @@ LAYOUTS = ("auto", "ncdhw", "volumes", "all")
 #: level. 1 % dropped 45 % of coarse pixels of synthetic scenes (every slanted surface); real
 #: depth edges are larger than 5 % (94 % of coarse pixels survive it).
 GT_BLOCK_TOLERANCE = 0.05
+#: Gradient norm that every update is clipped to (training's default, and adaptation's).
+GRAD_CLIP = 10.0
 
 
 @dataclass(frozen=True)
@@ -59,8 +61,11 @@ class TrainConfig:
     far_planes: float = 0.0  # coarse planes this many spacings beyond the range (hypotheses.py)
     pose_noise: float = 0.0  # sources' pose error, up to this many pixels (data/datasets.py)
     layout: str = "auto"  # memory layout, see LAYOUTS
+    grad_clip: float = GRAD_CLIP  # gradient norm each update is clipped to
 
     def __post_init__(self):
+        if not self.grad_clip > 0:
+            raise InputError(f"--grad-clip must be above 0, not {self.grad_clip}.")
         if not 0.0 <= self.real_share <= 1.0:
             raise InputError(f"--real-share must be between 0 and 1, not {self.real_share}.")
         check_layout(self.layout)

@@ -85,10 +85,6 @@ def sweep_far_end(depth_min: torch.Tensor, depth_max: torch.Tensor, planes: int,
     return torch.tensor(ends, dtype=depth_max.dtype, device=depth_max.device)
 
 
-#: Gradient norm that training and adaptation clip every update to.
-GRAD_CLIP = 10.0
-
-
 def run_batch(model: AACVPMVSNet, batch: dict, cfg: TrainConfig):
     """Forward one batch; returns the model output, the ground-truth pyramid, the loss and
     the per-level losses (finest first)."""
@@ -288,7 +284,7 @@ class Trainer:
             log.warning("non-finite loss at iteration %d: batch skipped", self.iteration)
             return self._result(float("nan"), parts, start)
         loss.backward()
-        norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), GRAD_CLIP)
+        norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
         if not torch.isfinite(norm):  # a rare non-finite gradient: skip the update
             log.warning("non-finite gradient at iteration %d: update skipped", self.iteration)
             self.optimizer.zero_grad(set_to_none=True)

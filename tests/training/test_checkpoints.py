@@ -263,3 +263,25 @@ def test_far_planes_move_the_training_sweep_as_inference_does(tmp_path):
     beyond = [far_end_beyond(a, b, 48, 2.0, True) for a, b in zip(lo, hi, strict=True)]
     assert torch.allclose(ends[2.0], torch.tensor(beyond), rtol=1e-5)
     assert bool((ends[2.0] > ends[0.0] * 1.01).all())
+
+
+@pytest.mark.parametrize("clip", [1e-3, 1e6])
+def test_the_update_uses_the_configured_gradient_clip(tmp_path, clip):
+    """--grad-clip: the gradient the optimizer steps with has at most that norm, and a clip
+    above the norm leaves it as it was."""
+    import dataclasses
+
+    from aacvp_cli.data.datasets import cache_scene
+
+    cfg = dataclasses.replace(_config(tmp_path, 5), size=(64, 48), grad_clip=clip)
+    cache_scene(cfg.cache_dir, 0, 3, (64, 48))
+    torch.manual_seed(0)
+    trainer = Trainer(cfg)
+    trainer.refresh_scenes()
+    trainer.step()
+    norm = float(torch.linalg.vector_norm(torch.stack(
+        [p.grad.norm() for p in trainer.model.parameters() if p.grad is not None])))
+    if clip < 1:
+        assert norm == pytest.approx(clip, rel=1e-3)
+    else:
+        assert 1e-3 < norm < clip
