@@ -101,6 +101,9 @@ def train_command(
         "--grad-clip", help="Clip every update's gradient to this "
         "norm (synthetic batches' median norm is about 25 at the shipped weights).")
     ] = TRAIN.grad_clip,
+    coarse_planes: Annotated[int, typer.Option(
+        "--coarse-planes", help="Planes of the coarse sweep in training; infer with the "
+        "same count (`aacvp depth --planes C,8`).")] = TRAIN.coarse_planes,
     far_planes: Annotated[float, typer.Option(
         "--far-planes", help="Let the coarse planes reach this many plane "
         "spacings beyond the far end of each depth range, as `aacvp depth --far-planes` does "
@@ -145,6 +148,7 @@ def train_command(
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
         coarse_ce=coarse_ce, min_visible=min_visible, min_visible_from=min_visible_from,
         far_planes=far_planes, pose_noise=pose_noise, layout=layout, grad_clip=grad_clip,
+        coarse_planes=coarse_planes,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
         network=_network(coarse_spacing, level_norms, source_weights),

@@ -62,8 +62,11 @@ class TrainConfig:
     pose_noise: float = 0.0  # sources' pose error, up to this many pixels (data/datasets.py)
     layout: str = "auto"  # memory layout, see LAYOUTS
     grad_clip: float = GRAD_CLIP  # gradient norm each update is clipped to
+    coarse_planes: int = 48  # planes of the coarse sweep (the depth stage's --planes C,8)
 
     def __post_init__(self):
+        if self.coarse_planes < 2:
+            raise InputError(f"--coarse-planes must be at least 2, not {self.coarse_planes}.")
         if not self.grad_clip > 0:
             raise InputError(f"--grad-clip must be above 0, not {self.grad_clip}.")
         if not 0.0 <= self.real_share <= 1.0:

@@ -88,15 +88,17 @@ def sweep_far_end(depth_min: torch.Tensor, depth_max: torch.Tensor, planes: int,
 def run_batch(model: AACVPMVSNet, batch: dict, cfg: TrainConfig):
     """Forward one batch; returns the model output, the ground-truth pyramid, the loss and
     the per-level losses (finest first)."""
-    depth_cfg = DepthConfig().for_network(model.config)
+    depth_cfg = DepthConfig(coarse_planes=cfg.coarse_planes).for_network(model.config)
     inverse = bool(depth_cfg.inverse_depth)
     far_end = sweep_far_end(batch["depth_min"], batch["depth_max"], depth_cfg.coarse_planes,
                             cfg.far_planes, inverse)
     out = model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_min"],
                 far_end, levels=cfg.levels, depth_config=depth_cfg)
     gt = ground_truth_pyramid(batch["depth"], batch.get("sparse"), cfg.levels, cfg.gt_tolerance)
+    # The coarse loss's unit stays the default sweep's plane spacing: --coarse-planes changes
+    # the sweep, not the weight of the coarse level in the loss.
     loss, parts = multilevel_loss(
-        out["depths"], gt, batch["depth_min"], far_end, depth_cfg.coarse_planes,
+        out["depths"], gt, batch["depth_min"], far_end, DepthConfig().coarse_planes,
         cfg.loss_units, out["hypotheses"], inverse)
     if cfg.coarse_ce > 0:
         ce = plane_classification_loss(out["probs"][-1], gt[-1], batch["depth_min"], far_end,

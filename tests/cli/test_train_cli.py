@@ -24,12 +24,14 @@ def test_recipe_options_reach_the_training_config(tmp_path, monkeypatch):
     result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
                  "--coarse-ce", "0.5", "--min-visible", "2", "--far-planes", "2",
                  "--min-visible-from", "0.9", "--device", "cpu", "--source-weights",
-                 "--pose-noise", "1.5", "--grad-clip", "40")
+                 "--pose-noise", "1.5", "--grad-clip", "40",
+                 "--coarse-planes", "96")
     assert result.exit_code == 0, result.output
     cfg = seen["cfg"]
     assert cfg.coarse_ce == 0.5 and cfg.min_visible == 2 and cfg.far_planes == 2.0
     assert cfg.min_visible_from == 0.9 and cfg.device == "cpu" and cfg.pose_noise == 1.5
     assert cfg.network.source_weights and cfg.grad_clip == 40.0
+    assert cfg.coarse_planes == 96
 
 
 @pytest.mark.parametrize("validated", [True, False])
@@ -86,7 +88,7 @@ def test_pseudo_labels_without_their_projects_are_one_sentence(tmp_path):
 
 @pytest.mark.parametrize("args", [["--far-planes", "49"], ["--far-planes", "-1"],
                                   ["--min-visible-from", "1"], ["--min-visible-from", "-0.5"],
-                                  ["--grad-clip", "0"]])
+                                  ["--grad-clip", "0"], ["--coarse-planes", "1"]])
 def test_recipe_values_out_of_range_are_one_sentence(tmp_path, args):
     result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
                  "--device", "cpu", *args)

@@ -285,3 +285,20 @@ def test_the_update_uses_the_configured_gradient_clip(tmp_path, clip):
         assert norm == pytest.approx(clip, rel=1e-3)
     else:
         assert 1e-3 < norm < clip
+
+
+def test_coarse_planes_set_the_training_sweep(tmp_path):
+    """--coarse-planes: the coarse level sweeps that many planes; the finer ones keep 8."""
+    import dataclasses
+
+    from aacvp_cli.data.datasets import cache_scene
+    from aacvp_cli.training.train import collate, run_batch
+
+    cfg = dataclasses.replace(_config(tmp_path, 5), size=(64, 48), coarse_planes=16)
+    cache_scene(cfg.cache_dir, 0, 3, (64, 48))
+    trainer = Trainer(cfg)
+    trainer.refresh_scenes()
+    samples, _ = trainer.draw_batch()
+    out, _, loss, _ = run_batch(trainer.model, collate(samples, trainer.device), cfg)
+    assert [h.shape[1] for h in out["hypotheses"]] == [8, 16]
+    assert torch.isfinite(loss)
