@@ -11,11 +11,15 @@ two sources at the cache's crop size, ``--levels 1``, eval mode), per weight fil
   replaced by the truth.
 
 Then the network's finest-level error by how far its coarse depth was off, in coarse planes
-(inverse depth, the sweep's own spacing; each fine pixel takes its 2 x 2 block's). Prints
-Markdown tables.
+(inverse depth, the spacing of the default sweep of 48 whatever ``--coarse-planes`` sweeps;
+each fine pixel takes its 2 x 2 block's). Prints Markdown tables.
 
     python benchmarks/coarse_oracle.py aacvp_cli/weights/aacvp_synthetic.pt \
-        [--cache cache/synthetic320] [--size 320x256] [--scenes 8] [--threads 2]
+        [--cache cache/synthetic320] [--size 320x256] [--scenes 8] [--coarse-planes 48] \
+        [--seen-by N] [--threads 2]
+
+``--seen-by N``: only the pixels at least N of the two sources see count (the same samples:
+the mask draws no random numbers).
 """
 
 from __future__ import annotations
@@ -78,7 +82,7 @@ def finest_errors(depth: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Tenso
 
 def evaluate(path: Path, data, cfg: TrainConfig, gross: float) -> tuple[dict, list]:
     model = model_from_payload(read_checkpoint(path), path, None).eval()
-    planes = DepthConfig().for_network(model.config).coarse_planes
+    planes = DepthConfig().coarse_planes  # the unit of the bins and of "gross"
     swap = CoarseSwap(model)
     swap.planes = planes
     rows = {"network": [0.0, 0.0, 0], "coarse oracle": [0.0, 0.0, 0],
@@ -120,18 +124,24 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("cache/synthetic320"))
     parser.add_argument("--size", default="320x256", help="crop WxH, the cache's training size")
     parser.add_argument("--scenes", type=int, default=8, help="validation scenes")
+    parser.add_argument("--coarse-planes", type=int, default=48, help="planes of the sweep")
     parser.add_argument("--gross", type=float, default=2.0, help="coarse planes off = gross")
+    parser.add_argument("--seen-by", type=int, default=0, help="count only pixels this "
+                        "many sources see (0: every pixel with depth)")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     size = tuple(int(v) for v in args.size.lower().split("x"))
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(out_dir=Path(tmp), cache_dir=args.cache, size=size, num_views=3,
-                          levels=1, val_scenes=args.scenes)
-        data = CachedSceneDataset(prepare_validation(cfg), SampleConfig(cfg.num_views, cfg.size),
+                          levels=1, val_scenes=args.scenes, coarse_planes=args.coarse_planes)
+        data = CachedSceneDataset(prepare_validation(cfg), SampleConfig(cfg.num_views, cfg.size,
+                                                                    min_visible=args.seen_by),
                                   fixed_reference=True)
         print(f"{args.scenes} validation scenes of {args.cache}, {args.size}, 1 reference + 2 "
-              "sources, levels 1 (coarse at half size), eval mode\n")
+              "sources, levels 1 (coarse at half size), "
+              f"{args.coarse_planes} coarse planes, eval mode, pixels seen by at least "
+              f"{args.seen_by} sources\n")
         for path in args.weights:
             rows, bins = evaluate(path, data, cfg, args.gross)
             print(f"### {path}\n\n| coarse depth | AbsRel | within 1 % |\n|---|---:|---:|")

@@ -13,7 +13,7 @@ Convention: COLMAP pixel centres; a crop at ``(x0, y0)`` shifts the principal po
 from __future__ import annotations
 
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -259,9 +259,8 @@ class CachedSceneDataset(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, self.epoch, index])
         arrays = load_scene_arrays(self.paths[index])
-        if self.fixed:  # validation: no jitter, reference 0, best sources
-            cfg = SampleConfig(
-                self.cfg.num_views, self.cfg.size, 1.0, False, self.cfg.num_views - 1
-            )
+        if self.fixed:  # validation: no jitter, reference 0, best sources; masks as asked
+            cfg = replace(self.cfg, scale_jitter=1.0, colour_jitter=False,
+                          source_pool=self.cfg.num_views - 1)
             return make_sample(arrays, cfg, rng, ref=index % len(arrays["images"]))
         return make_sample(arrays, self.cfg, rng)

@@ -166,3 +166,16 @@ def test_noisy_source_poses_shift_the_image_by_the_asked_pixels():
         uv = K @ axis_point
         shifts.append(np.hypot(uv[0] / uv[2] - 80, uv[1] / uv[2] - 64))
     assert abs(np.sqrt(np.mean(np.square(shifts))) - 1.5) < 0.05
+
+
+def test_validation_samples_keep_the_callers_visibility_mask(tmp_path):
+    """The fixed-reference (validation) dataset drops the jitter but not ``min_visible``:
+    the same images and cameras, fewer pixels with depth."""
+    from aacvp_cli.data.datasets import CachedSceneDataset
+
+    path = cache_scene(tmp_path, 7, 4, (96, 72))
+    full, masked = (CachedSceneDataset([path], SampleConfig(3, (64, 48), min_visible=n),
+                                       fixed_reference=True)[0] for n in (0, 1))
+    assert torch.equal(full["images"], masked["images"])
+    assert torch.equal(full["cam_from_world"], masked["cam_from_world"])
+    assert 0 < int((masked["depth"] > 0).sum()) < int((full["depth"] > 0).sum())
