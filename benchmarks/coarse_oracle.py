@@ -38,6 +38,8 @@ sys.path.insert(0, str(REPO))
 from aacvp_cli.config import DepthConfig  # noqa: E402
 from aacvp_cli.data.datasets import CachedSceneDataset, SampleConfig  # noqa: E402
 from aacvp_cli.network.checkpoint import model_from_payload, read_checkpoint  # noqa: E402
+from aacvp_cli.network.hypotheses import epipolar_depth_step  # noqa: E402
+from aacvp_cli.network.pyramid import level_intrinsics  # noqa: E402
 from aacvp_cli.training.config import TrainConfig  # noqa: E402
 from aacvp_cli.training.losses import ground_truth_pyramid  # noqa: E402
 from aacvp_cli.training.train import collate, prepare_validation, run_batch  # noqa: E402
@@ -74,6 +76,20 @@ class CoarseSwap:
         return dataclasses.replace(out, depth=torch.where(keep, self.truth, out.depth))
 
 
+def pixels_per_plane(batch: dict, truth: torch.Tensor, planes: int) -> torch.Tensor:
+    """Coarse pixels of epipolar motion (mean over the sources) per coarse plane at the true
+    depth, inverse-depth planes over the sample's range. Shapes: truth (B, h, w) -> (N,)."""
+    K = level_intrinsics(batch["K"], 1)
+    ref = batch["cam_from_world"][:, 0]
+    poses = [batch["cam_from_world"][:, s] @ torch.linalg.inv(ref)
+             for s in range(1, batch["K"].shape[1])]
+    depth = truth.clamp(min=1e-6)
+    step = epipolar_depth_step(depth, K[:, 0], list(K[:, 1:].unbind(1)), poses, 1.0)
+    lo, hi = batch["depth_min"][:, None, None], batch["depth_max"][:, None, None]
+    spacing = depth.square() * (1 / lo - 1 / hi) / (planes - 1)
+    return (spacing / step)[truth > 0]
+
+
 def finest_errors(depth: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Relative error and its mask (pixels with truth), finest level. Shapes: (B, H, W)."""
     valid = truth > 0
@@ -88,11 +104,13 @@ def evaluate(path: Path, data, cfg: TrainConfig, gross: float) -> tuple[dict, li
     rows = {"network": [0.0, 0.0, 0], "coarse oracle": [0.0, 0.0, 0],
             f"gross coarse errors (> {gross:g} planes) fixed": [0.0, 0.0, 0]}
     bins = [[0, 0.0, 0.0] for _ in BINS[:-1]] + [[0, 0.0, 0.0]]  # last: no coarse truth
+    motion = []
     with torch.no_grad():
         for i in range(len(data)):
             batch = collate([data[i]], torch.device("cpu"))
             truth = ground_truth_pyramid(batch["depth"], None, cfg.levels, cfg.gt_tolerance)
             swap.range = (batch["depth_min"], batch["depth_max"])
+            motion.append(pixels_per_plane(batch, truth[-1], planes))
             for name, (coarse_truth, limit) in zip(rows, [(None, None), (truth[-1], None),
                                                           (truth[-1], gross)], strict=True):
                 swap.truth, swap.gross = coarse_truth, limit
@@ -115,7 +133,7 @@ def evaluate(path: Path, data, cfg: TrainConfig, gross: float) -> tuple[dict, li
                     bins[-1][0] += int(sel.sum())
                     bins[-1][1] += float(rel[sel].sum())
                     bins[-1][2] += float((rel[sel] < 0.01).sum())
-    return rows, bins
+    return rows, bins, torch.cat(motion)
 
 
 def main() -> None:
@@ -143,7 +161,7 @@ def main() -> None:
               f"{args.coarse_planes} coarse planes, eval mode, pixels seen by at least "
               f"{args.seen_by} sources\n")
         for path in args.weights:
-            rows, bins = evaluate(path, data, cfg, args.gross)
+            rows, bins, motion = evaluate(path, data, cfg, args.gross)
             print(f"### {path}\n\n| coarse depth | AbsRel | within 1 % |\n|---|---:|---:|")
             for name, (rel, within, n) in rows.items():
                 print(f"| {name} | {rel / n:.4f} | {within / n:.3f} |")
@@ -156,7 +174,10 @@ def main() -> None:
                 if n:
                     print(f"| {label} | {n / total:.3f} | {rel / n:.3f} | {within / n:.3f} | "
                           f"{rel / err:.3f} |")
-            print()
+            p10, p50, p90 = torch.quantile(motion.float(), torch.tensor([0.1, 0.5, 0.9])).tolist()
+            print(f"\nCoarse pixels of motion per 48-plane spacing at the true depth: p10 "
+                  f"{p10:.2f}, median {p50:.2f}, p90 {p90:.2f}; the residual planes span +-"
+                  f"{DepthConfig().residual_planes / 4:g} coarse pixels.\n")
 
 
 if __name__ == "__main__":
