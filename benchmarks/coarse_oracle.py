@@ -58,12 +58,11 @@ def plane_error(depth: torch.Tensor, truth: torch.Tensor, depth_min: torch.Tenso
 class CoarseSwap:
     """Wraps ``model.estimate_level``: the coarse level's depth is replaced where ``mask``."""
 
-    def __init__(self, model):
-        self.model, self.original = model, model.estimate_level
+    def __init__(self, model, planes: int):
+        self.original, self.planes = model.estimate_level, planes  # planes: unit of ``gross``
         self.truth: torch.Tensor | None = None
         self.gross: float | None = None  # None: replace every pixel with truth
         self.range: tuple[torch.Tensor, torch.Tensor] | None = None
-        self.planes = 48
         model.estimate_level = self
 
     def __call__(self, inputs, hypotheses, residual=False):
@@ -77,17 +76,18 @@ class CoarseSwap:
 
 
 def pixels_per_plane(batch: dict, truth: torch.Tensor, planes: int) -> torch.Tensor:
-    """Coarse pixels of epipolar motion (mean over the sources) per coarse plane at the true
-    depth, inverse-depth planes over the sample's range. Shapes: truth (B, h, w) -> (N,)."""
+    """Coarse pixels a source moves per coarse plane at the true depth (inverse-depth planes
+    over the sample's range), averaged over the sources as ``plane_motion.py`` averages them.
+    Shapes: truth (B, h, w) -> (N,)."""
     K = level_intrinsics(batch["K"], 1)
-    ref = batch["cam_from_world"][:, 0]
-    poses = [batch["cam_from_world"][:, s] @ torch.linalg.inv(ref)
-             for s in range(1, batch["K"].shape[1])]
     depth = truth.clamp(min=1e-6)
-    step = epipolar_depth_step(depth, K[:, 0], list(K[:, 1:].unbind(1)), poses, 1.0)
     lo, hi = batch["depth_min"][:, None, None], batch["depth_max"][:, None, None]
     spacing = depth.square() * (1 / lo - 1 / hi) / (planes - 1)
-    return (spacing / step)[truth > 0]
+    ref_inverse = torch.linalg.inv(batch["cam_from_world"][:, 0])
+    motions = [spacing / epipolar_depth_step(depth, K[:, 0], [K[:, s]],
+                                             [batch["cam_from_world"][:, s] @ ref_inverse])
+               for s in range(1, K.shape[1])]
+    return torch.stack(motions).mean(0)[truth > 0]
 
 
 def finest_errors(depth: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -96,14 +96,20 @@ def finest_errors(depth: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Tenso
     return (depth - truth).abs() / truth.clamp(min=1e-9), valid
 
 
+def accumulate(sums: list, rel: torch.Tensor, selected: torch.Tensor) -> None:
+    """``sums`` += [sum of relative errors, pixels within 1 %, pixels] over ``selected``."""
+    sums[0] += float(rel[selected].sum())
+    sums[1] += float((rel[selected] < 0.01).sum())
+    sums[2] += int(selected.sum())
+
+
 def evaluate(path: Path, data, cfg: TrainConfig, gross: float) -> tuple[dict, list]:
     model = model_from_payload(read_checkpoint(path), path, None).eval()
     planes = DepthConfig().coarse_planes  # the unit of the bins and of "gross"
-    swap = CoarseSwap(model)
-    swap.planes = planes
+    swap = CoarseSwap(model, planes)
     rows = {"network": [0.0, 0.0, 0], "coarse oracle": [0.0, 0.0, 0],
             f"gross coarse errors (> {gross:g} planes) fixed": [0.0, 0.0, 0]}
-    bins = [[0, 0.0, 0.0] for _ in BINS[:-1]] + [[0, 0.0, 0.0]]  # last: no coarse truth
+    bins = [[0.0, 0.0, 0] for _ in BINS]  # one per bin, the last: no coarse truth
     motion = []
     with torch.no_grad():
         for i in range(len(data)):
@@ -116,23 +122,15 @@ def evaluate(path: Path, data, cfg: TrainConfig, gross: float) -> tuple[dict, li
                 swap.truth, swap.gross = coarse_truth, limit
                 out, gt, _, _ = run_batch(model, batch, cfg)
                 rel, valid = finest_errors(out["depths"][0], gt[0])
-                rows[name][0] += float(rel[valid].sum())
-                rows[name][1] += float((rel[valid] < 0.01).sum())
-                rows[name][2] += int(valid.sum())
+                accumulate(rows[name], rel, valid)
                 if coarse_truth is None:
                     coarse_err = plane_error(out["depths"][-1], truth[-1], *swap.range, planes)
                     coarse_err = torch.where(truth[-1] > 0, coarse_err, torch.nan)
                     up = torch.nn.functional.interpolate(coarse_err[:, None], size=rel.shape[-2:],
                                                          mode="nearest")[:, 0]
                     for b, (lo, hi) in enumerate(zip(BINS[:-1], BINS[1:], strict=True)):
-                        sel = valid & (up >= lo) & (up < hi)
-                        bins[b][0] += int(sel.sum())
-                        bins[b][1] += float(rel[sel].sum())
-                        bins[b][2] += float((rel[sel] < 0.01).sum())
-                    sel = valid & up.isnan()
-                    bins[-1][0] += int(sel.sum())
-                    bins[-1][1] += float(rel[sel].sum())
-                    bins[-1][2] += float((rel[sel] < 0.01).sum())
+                        accumulate(bins[b], rel, valid & (up >= lo) & (up < hi))
+                    accumulate(bins[-1], rel, valid & up.isnan())
     return rows, bins, torch.cat(motion)
 
 
@@ -165,12 +163,12 @@ def main() -> None:
             print(f"### {path}\n\n| coarse depth | AbsRel | within 1 % |\n|---|---:|---:|")
             for name, (rel, within, n) in rows.items():
                 print(f"| {name} | {rel / n:.4f} | {within / n:.3f} |")
-            total = sum(b[0] for b in bins)
-            err = sum(b[1] for b in bins)
+            total = sum(b[2] for b in bins)
+            err = sum(b[0] for b in bins)
             print("\n| network's coarse error (planes) | share of pixels | AbsRel | within 1 % "
                   "| contribution |\n|---|---:|---:|---:|---:|")
             labels = [f"{lo:g} to {hi:g}" for lo, hi in zip(BINS[:-1], BINS[1:], strict=True)]
-            for label, (n, rel, within) in zip(labels + ["no coarse truth"], bins, strict=True):
+            for label, (rel, within, n) in zip(labels + ["no coarse truth"], bins, strict=True):
                 if n:
                     print(f"| {label} | {n / total:.3f} | {rel / n:.3f} | {within / n:.3f} | "
                           f"{rel / err:.3f} |")

@@ -22,14 +22,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from aacvp_cli.geometry.camera import transform, world_to_pixels  # noqa: E402
 from aacvp_cli.scene.colmap import load_scene  # noqa: E402
-
-
-def project(K: np.ndarray, cam_from_world: np.ndarray, world: np.ndarray) -> np.ndarray:
-    """(N, 3) world points -> (N, 2) pixels (COLMAP convention) of a pinhole view."""
-    cam = world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    uv = cam @ K.T
-    return uv[:, :2] / uv[:, 2:3]
 
 
 def motion_per_plane(scene, entry: dict, planes: int) -> np.ndarray:
@@ -38,19 +32,19 @@ def motion_per_plane(scene, entry: dict, planes: int) -> np.ndarray:
     scale = entry["processed"]["width"] / ref.width
     rows = scene.point_index(ref.point_ids)
     world = scene.points[rows[rows >= 0]]
-    cam = world @ ref.cam_from_world[:3, :3].T + ref.cam_from_world[:3, 3]
+    cam = transform(world, ref.cam_from_world)
     depth = cam[:, 2]
     keep = depth > 0
     world, cam, depth = world[keep], cam[keep], depth[keep]
     lo, hi = entry["depth_range"]
     step = (1 / lo - 1 / hi) / (planes - 1)
     moved_cam = cam / depth[:, None] / (1 / depth + step)[:, None]  # same ray, 1 plane nearer
-    moved = (moved_cam - ref.cam_from_world[:3, 3]) @ ref.cam_from_world[:3, :3]  # to world
+    moved = transform(moved_cam, ref.world_from_cam)
     motions = []
     for source in entry["sources"]:
         src = scene.views[scene.view_index(source["name"])]
-        a = project(src.K, src.cam_from_world, world)
-        b = project(src.K, src.cam_from_world, moved)
+        a, _ = world_to_pixels(world, src.K, src.cam_from_world)
+        b, _ = world_to_pixels(moved, src.K, src.cam_from_world)
         motions.append(np.linalg.norm(a - b, axis=1) * scale)
     return np.mean(motions, axis=0) if motions else np.zeros(0)
 

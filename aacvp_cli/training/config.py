@@ -6,7 +6,7 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from aacvp_cli.config import NetworkConfig, check_far_planes
+from aacvp_cli.config import DepthConfig, NetworkConfig, check_far_planes
 from aacvp_cli.errors import InputError
 
 LOSS_UNITS = ("planes", "relative", "range")
@@ -62,7 +62,7 @@ class TrainConfig:
     pose_noise: float = 0.0  # sources' pose error, up to this many pixels (data/datasets.py)
     layout: str = "auto"  # memory layout, see LAYOUTS
     grad_clip: float = GRAD_CLIP  # gradient norm each update is clipped to
-    coarse_planes: int = 48  # planes of the coarse sweep (the depth stage's --planes C,8)
+    coarse_planes: int = DepthConfig.coarse_planes  # planes of the coarse sweep (--planes C,8)
 
     def __post_init__(self):
         if self.coarse_planes < 2:
