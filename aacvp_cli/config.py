@@ -59,6 +59,18 @@ def check_far_planes(value: float) -> float:
     return float(value)
 
 
+MAX_PLANE_MOTION = 64.0  # coarse-level pixels, the most --plane-motion takes
+
+
+def check_plane_motion(value: float) -> float:
+    """``value`` as a float if it is a valid ``plane_motion`` (0 to ``MAX_PLANE_MOTION``
+    coarse-level pixels), else an ``InputError`` naming ``--plane-motion``."""
+    if not 0.0 <= value <= MAX_PLANE_MOTION:
+        raise InputError(f"--plane-motion takes coarse-level pixels between 0 and "
+                         f"{MAX_PLANE_MOTION:g}, not {value}.")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class DepthConfig:
     """How depth is searched at inference and training time (not part of the weights).
@@ -84,7 +96,11 @@ class DepthConfig:
     ``benchmarks/results_depth_settings.md``); photometric: after the finest level, a short
     NCC search around the depth (``inference.photometric``; on from session 23: the training
     projects chose it, ``benchmarks/results_depth_settings.md``; the fast preset leaves it
-    off).
+    off); plane_motion: at inference, more coarse planes (a multiple of 8, at most
+    ``max_coarse_planes``) where ``coarse_planes`` of them would move a pixel's projection in
+    the sources by more than this many pixels of the coarse level from plane to plane
+    (median, ``network.hypotheses.coarse_plane_motion``; 0: always ``coarse_planes``); the
+    range's far end is that of ``coarse_planes`` planes either way.
     """
 
     coarse_planes: int = 48
@@ -96,15 +112,21 @@ class DepthConfig:
     coarse_window: int = 0
     far_planes: float = 2.0
     photometric: bool = True
+    plane_motion: float = 0.0
+    max_coarse_planes: int = 192
 
     def to_dict(self) -> dict:
-        """The fields; ``refine_passes``, ``coarse_window``, ``far_planes`` and ``photometric``
-        only when not 0 (False), so that the runs made before they existed keep their config
-        hash; without the photometric step the ``photometric`` confidence is ``finest``'s."""
+        """The fields; ``refine_passes``, ``coarse_window``, ``far_planes``, ``photometric``
+        and ``plane_motion`` only when not 0 (False), ``max_coarse_planes`` only with
+        ``plane_motion``, so that the runs made before they existed keep their config hash;
+        without the photometric step the ``photometric`` confidence is ``finest``'s."""
         fields = asdict(self)
         if fields["confidence_mode"] == "photometric" and not self.photometric:
             fields["confidence_mode"] = "finest"
-        for name in ("refine_passes", "coarse_window", "far_planes", "photometric"):
+        if not self.plane_motion:
+            del fields["max_coarse_planes"]
+        for name in ("refine_passes", "coarse_window", "far_planes", "photometric",
+                     "plane_motion"):
             if not fields[name]:
                 del fields[name]
         return fields

@@ -31,6 +31,7 @@ from aacvp_cli.cli.options import (
     OverwriteOpt,
     PhotometricRefineOpt,
     PixelIntervalOpt,
+    PlaneMotionOpt,
     PlanesOpt,
     PrecisionOpt,
     PresetOpt,
@@ -75,14 +76,15 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
                  depth_range: tuple[float, float] | None = None, planes: str | None = None,
                  refine: int | None = None, pixel_interval: float | None = None,
                  coarse_window: int | None = None, far_planes: float | None = None,
-                 photometric: bool | None = None, **options):
+                 plane_motion: float | None = None, photometric: bool | None = None,
+                 **options):
     """The preset's ``InferenceConfig`` with the options of ``depth`` and ``reconstruct`` applied,
     by their parameter names: ``levels`` and ``tile`` (auto or a number), ``max_memory`` (GB),
     ``depth_range`` (MIN MAX), ``planes`` (COARSE,RESIDUAL), ``refine``, ``pixel_interval``,
-    ``coarse_window``, ``far_planes`` and ``photometric`` (the search) and every other
-    option that was given (not None), named as its config field. Both commands call this, so
-    an option is translated in one place."""
-    from aacvp_cli.config import INFERENCE_PRESETS, check_far_planes
+    ``coarse_window``, ``far_planes``, ``plane_motion`` and ``photometric`` (the search) and
+    every other option that was given (not None), named as its config field. Both commands
+    call this, so an option is translated in one place."""
+    from aacvp_cli.config import INFERENCE_PRESETS, check_far_planes, check_plane_motion
 
     if preset not in INFERENCE_PRESETS:
         raise InputError(f"--preset must be one of {', '.join(INFERENCE_PRESETS)}, not "
@@ -109,6 +111,8 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
         search["coarse_window"] = coarse_window
     if far_planes is not None:
         search["far_planes"] = check_far_planes(far_planes)
+    if plane_motion is not None:
+        search["plane_motion"] = check_plane_motion(plane_motion)
     if photometric is not None:
         search["photometric"] = bool(photometric)
     if search:
@@ -145,6 +149,7 @@ def depth_command(
     pixel_interval: PixelIntervalOpt = None,
     coarse_window: CoarseWindowOpt = None,
     far_planes: FarPlanesOpt = None,
+    plane_motion: PlaneMotionOpt = None,
     photometric: PhotometricRefineOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
@@ -174,6 +179,7 @@ def depth_command(
                           threads=threads, depth_range=depth_range, planes=planes,
                           refine=refine, pixel_interval=pixel_interval,
                           coarse_window=coarse_window, far_planes=far_planes,
+                          plane_motion=plane_motion,
                           photometric=photometric)
     result = depth(project, images, out, refs, config, weights, overwrite,
                    progress=StageBars(echo_failures=len(refs) > 1, transient=True), model=model,
@@ -202,6 +208,7 @@ def reconstruct_command(
     pixel_interval: PixelIntervalOpt = None,
     coarse_window: CoarseWindowOpt = None,
     far_planes: FarPlanesOpt = None,
+    plane_motion: PlaneMotionOpt = None,
     photometric: PhotometricRefineOpt = None,
     max_size: MaxSizeOpt = None,
     levels: LevelsOpt = "auto",
@@ -234,6 +241,7 @@ def reconstruct_command(
                           threads=threads, depth_range=depth_range, planes=planes,
                           refine=refine, pixel_interval=pixel_interval,
                           coarse_window=coarse_window, far_planes=far_planes,
+                          plane_motion=plane_motion,
                           photometric=photometric)
     cluster = ray_options(ray, ray_address, workers, cpus_per_worker, gpus_per_worker)
     result = reconstruct(project, out, images, split_refs(refs), config, weights, overwrite,

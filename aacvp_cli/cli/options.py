@@ -65,6 +65,10 @@ CoarseWindowOpt = Annotated[int | None, typer.Option(
 FarPlanesOpt = Annotated[float | None, typer.Option(
     "--far-planes", help="Let the coarse planes reach this many plane spacings beyond the far "
     "end of each depth range (at most 5x it; default 2; 0: they end there).")]
+PlaneMotionOpt = Annotated[float | None, typer.Option(
+    "--plane-motion", metavar="PIXELS", help="Add coarse planes (up to 192) to a view whose "
+    "sources would see a pixel move more than this many coarse-level pixels from plane to "
+    "plane: wide baselines (default 0: always the --planes count).")]
 PhotometricRefineOpt = Annotated[bool | None, typer.Option(
     "--photometric/--no-photometric", help="After the network, move each depth to where the "
     "reference and its two best sources match best (NCC over 11 x 11 pixels, within 3 pixels "

@@ -104,6 +104,11 @@ def train_command(
     coarse_planes: Annotated[int, typer.Option(
         "--coarse-planes", help="Planes of the coarse sweep in training; infer with the "
         "same count (`aacvp depth --planes C,8`).")] = TRAIN.coarse_planes,
+    plane_motion: Annotated[float, typer.Option(
+        "--plane-motion", metavar="PIXELS", help="Add coarse planes (up to 192) to a batch "
+        "whose sources would see a pixel move more than this many coarse-level pixels from "
+        "plane to plane; infer with the same `aacvp depth --plane-motion` (0: off).")
+    ] = TRAIN.plane_motion,
     far_planes: Annotated[float, typer.Option(
         "--far-planes", help="Let the coarse planes reach this many plane "
         "spacings beyond the far end of each depth range, as `aacvp depth --far-planes` does "
@@ -148,7 +153,7 @@ def train_command(
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
         coarse_ce=coarse_ce, min_visible=min_visible, min_visible_from=min_visible_from,
         far_planes=far_planes, pose_noise=pose_noise, layout=layout, grad_clip=grad_clip,
-        coarse_planes=coarse_planes,
+        coarse_planes=coarse_planes, plane_motion=plane_motion,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
         network=_network(coarse_spacing, level_norms, source_weights),

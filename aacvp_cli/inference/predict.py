@@ -29,15 +29,16 @@ from aacvp_cli.inference.photometric import (
 )
 from aacvp_cli.inference.tiling import Tile, choose_tile, plan_tiles
 from aacvp_cli.network.hypotheses import (
-    coarse_planes,
     epipolar_depth_step,
     far_end_beyond,
     residual_planes,
+    sweep_planes,
     upsample_depth,
 )
 from aacvp_cli.network.model import (
     LevelInputs,
     LevelOutput,
+    coarse_cameras,
     combine_confidence,
     mode_expectation,
 )
@@ -155,10 +156,16 @@ def _readout(out: LevelOutput, window: int) -> torch.Tensor:
 
 def level_hypotheses(inputs: LevelInputs, previous: torch.Tensor | None, cfg: DepthConfig,
                      depth_min: torch.Tensor, depth_max: torch.Tensor) -> torch.Tensor:
-    """(1, D, H, W): coarse planes (``previous`` None) or residual planes around ``previous``."""
+    """(1, D, H, W): coarse planes (``previous`` None) or residual planes around ``previous``.
+
+    The coarse planes are ``cfg.coarse_planes`` of them, or more with ``cfg.plane_motion``
+    where those would move the projections in the sources by more than that per plane.
+    """
     hh, ww = inputs.ref.shape[-2:]
     if previous is None:
-        return coarse_planes(depth_min, depth_max, cfg.coarse_planes, hh, ww, cfg.inverse_depth)
+        return sweep_planes(depth_min, depth_max, cfg.coarse_planes, hh, ww,
+                            bool(cfg.inverse_depth), cfg.plane_motion, cfg.max_coarse_planes,
+                            **coarse_cameras(inputs))
     up = upsample_depth(previous, hh, ww)
     step = epipolar_depth_step(up, inputs.K_ref, inputs.K_srcs, inputs.src_from_ref,
                                cfg.pixel_interval)

@@ -8,6 +8,8 @@ over the sources that see the pixel in front of them).
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -50,6 +52,79 @@ def coarse_planes(
     else:
         planes = lo + steps[None] * (hi - lo)
     return planes[:, :, None, None].expand(-1, -1, height, width).contiguous()
+
+
+def coarse_plane_motion(
+    K_ref: torch.Tensor, K_src: list[torch.Tensor], src_from_ref: list[torch.Tensor],
+    src_sizes: list[tuple[int, int]], planes: torch.Tensor, stride: int = 2,
+) -> list[float]:
+    """Per sample, the median source-pixel motion from one coarse plane to the next: how much
+    the sweep aliases.
+
+    For every ``stride``-th reference pixel of the level and every pair of neighbouring
+    planes: the distance between the pixel's projections at the two depths, in the source's
+    pixels of this level, averaged over the sources where both projections are in front of
+    the camera and inside the source (``src_sizes`` (height, width)); the median over the
+    pixel/plane pairs that at least one source sees (0.0 where none does).
+
+    Shapes: K_* (B, 3, 3) at this level; src_from_ref S x (B, 4, 4); planes (B, D, H, W)
+    (``coarse_planes``: the same depths at every pixel, only pixel (0, 0) is read) -> B floats.
+    Convention: pixel-centre.
+    """
+    b, _, h, w = planes.shape
+    depths = planes[:, :, 0, 0].float()
+    total = count = 0.0
+    for k_src, pose, (sh, sw) in zip(K_src, src_from_ref, src_sizes, strict=True):
+        rot, trans = relative_projection(K_ref.float(), k_src.float(), pose.float())
+        rays = reference_rays(rot, h, w).view(b, 3, h, w)[..., ::stride, ::stride]
+        rays = rays.reshape(b, 3, 1, -1)
+        proj = rays * depths[:, None, :, None] + trans[:, :, :, None]  # (B, 3, D, P)
+        z = proj[:, 2]
+        uv = proj[:, :2] / z.clamp(min=1e-9)[:, None]
+        u, v = uv[:, 0], uv[:, 1]
+        inside = (z > 1e-6) & (u >= 0) & (u <= sw) & (v >= 0) & (v <= sh)
+        step = torch.linalg.vector_norm(uv[:, :, 1:] - uv[:, :, :-1], dim=1)  # (B, D-1, P)
+        seen = inside[:, 1:] & inside[:, :-1] & torch.isfinite(step)
+        total = total + torch.where(seen, step, torch.zeros_like(step))
+        count = count + seen.float()
+    if not torch.is_tensor(count):
+        return [0.0] * b
+    return [float((t[c > 0] / c[c > 0]).median()) if bool((c > 0).any()) else 0.0
+            for t, c in zip(total, count, strict=True)]
+
+
+def planes_for_motion(motion: float, planes: int, target: float, most: int) -> int:
+    """Coarse planes that bring ``motion`` (pixels per plane with ``planes`` planes) to about
+    ``target``: ``planes`` where it is already at or below it, else the count whose spacing
+    is ``motion / target`` times finer, rounded up to a multiple of 8 and at most ``most``
+    (never below ``planes``). ``target <= 0``: ``planes``.
+    """
+    if target <= 0 or motion <= target:
+        return planes
+    wanted = 1 + (planes - 1) * motion / target
+    return max(planes, min(int(most), 8 * math.ceil(wanted / 8)))
+
+
+def sweep_planes(
+    depth_min: torch.Tensor, depth_max: torch.Tensor, planes: int, height: int, width: int,
+    inverse: bool, plane_motion: float = 0.0, most: int = 192,
+    K_ref: torch.Tensor | None = None, K_src: list[torch.Tensor] | None = None,
+    src_from_ref: list[torch.Tensor] | None = None,
+    src_sizes: list[tuple[int, int]] | None = None,
+) -> torch.Tensor:
+    """The coarse sweep (B, D, H, W): ``coarse_planes`` with ``planes`` planes, or with
+    ``plane_motion`` above 0 the count ``planes_for_motion`` gives the sample whose sources
+    move the most per plane (the cameras of the level: K_* (B, 3, 3), src_from_ref S x
+    (B, 4, 4), src_sizes S x (height, width)); the same count for the whole batch.
+    """
+    sweep = coarse_planes(depth_min, depth_max, planes, height, width, inverse)
+    if plane_motion <= 0:
+        return sweep
+    motion = max(coarse_plane_motion(K_ref, K_src, src_from_ref, src_sizes, sweep))
+    count = planes_for_motion(motion, planes, plane_motion, most)
+    if count == planes:
+        return sweep
+    return coarse_planes(depth_min, depth_max, count, height, width, inverse)
 
 
 def upsample_depth(depth: torch.Tensor, height: int, width: int) -> torch.Tensor:

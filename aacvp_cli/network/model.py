@@ -16,9 +16,9 @@ from aacvp_cli.config import DepthConfig, NetworkConfig
 from aacvp_cli.network.cost_volume import build_cost_volume
 from aacvp_cli.network.features import FeatureExtractor, extract_features
 from aacvp_cli.network.hypotheses import (
-    coarse_planes,
     epipolar_depth_step,
     residual_planes,
+    sweep_planes,
     upsample_depth,
 )
 from aacvp_cli.network.pyramid import (
@@ -202,8 +202,9 @@ class AACVPMVSNet(nn.Module):
             )
             hh, ww = inputs.ref.shape[-2:]
             if not outputs:
-                hyp = coarse_planes(depth_min, depth_max, cfg.coarse_planes, hh, ww,
-                                    cfg.inverse_depth)
+                hyp = sweep_planes(depth_min, depth_max, cfg.coarse_planes, hh, ww,
+                                   bool(cfg.inverse_depth), cfg.plane_motion,
+                                   cfg.max_coarse_planes, **coarse_cameras(inputs))
             else:
                 up = upsample_depth(outputs[-1].depth.detach(), hh, ww)
                 step = epipolar_depth_step(up, inputs.K_ref, inputs.K_srcs, poses,
@@ -219,6 +220,12 @@ class AACVPMVSNet(nn.Module):
             "probs": [o.prob for o in outputs],
             "hypotheses": [o.hypotheses for o in outputs],
         }
+
+
+def coarse_cameras(inputs: LevelInputs) -> dict:
+    """The cameras ``network.hypotheses.sweep_planes`` measures the sweep's motion with."""
+    return {"K_ref": inputs.K_ref, "K_src": inputs.K_srcs, "src_from_ref": inputs.src_from_ref,
+            "src_sizes": [tuple(src.shape[-2:]) for src in inputs.srcs]}
 
 
 def combine_confidence(outputs: list[LevelOutput], mode: str = "finest") -> torch.Tensor:

@@ -6,7 +6,7 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from aacvp_cli.config import DepthConfig, NetworkConfig, check_far_planes
+from aacvp_cli.config import DepthConfig, NetworkConfig, check_far_planes, check_plane_motion
 from aacvp_cli.errors import InputError
 
 LOSS_UNITS = ("planes", "relative", "range")
@@ -63,10 +63,12 @@ class TrainConfig:
     layout: str = "auto"  # memory layout, see LAYOUTS
     grad_clip: float = GRAD_CLIP  # gradient norm each update is clipped to
     coarse_planes: int = DepthConfig.coarse_planes  # planes of the coarse sweep (--planes C,8)
+    plane_motion: float = 0.0  # more coarse planes where they move this far (DepthConfig)
 
     def __post_init__(self):
         if self.coarse_planes < 2:
             raise InputError(f"--coarse-planes must be at least 2, not {self.coarse_planes}.")
+        check_plane_motion(self.plane_motion)
         if not self.grad_clip > 0:
             raise InputError(f"--grad-clip must be above 0, not {self.grad_clip}.")
         if not 0.0 <= self.real_share <= 1.0:

@@ -88,7 +88,8 @@ def sweep_far_end(depth_min: torch.Tensor, depth_max: torch.Tensor, planes: int,
 def run_batch(model: AACVPMVSNet, batch: dict, cfg: TrainConfig):
     """Forward one batch; returns the model output, the ground-truth pyramid, the loss and
     the per-level losses (finest first)."""
-    depth_cfg = DepthConfig(coarse_planes=cfg.coarse_planes).for_network(model.config)
+    depth_cfg = DepthConfig(coarse_planes=cfg.coarse_planes,
+                            plane_motion=cfg.plane_motion).for_network(model.config)
     inverse = bool(depth_cfg.inverse_depth)
     far_end = sweep_far_end(batch["depth_min"], batch["depth_max"], depth_cfg.coarse_planes,
                             cfg.far_planes, inverse)

@@ -45,11 +45,13 @@ def test_planes_reach_the_depth_search_and_the_config_record(project, weights):
 def test_the_plane_search_options_reach_the_depth_search_and_the_record(
         project, weights):
     result = run("depth", project, "--ref", "1", "--weights", weights, "--refine", "1",
-                 "--pixel-interval", "0.5", "--coarse-window", "2", "--far-planes", "1.5", *FAST)
+                 "--pixel-interval", "0.5", "--coarse-window", "2", "--far-planes", "1.5",
+                 "--plane-motion", "1.5", *FAST)
     assert result.exit_code == 0, result.output
     depth = json.loads((project / "aacvp" / "run.json").read_text())["config"]["depth"]
     assert (depth["refine_passes"], depth["pixel_interval"]) == (1, 0.5)
     assert (depth["coarse_window"], depth["far_planes"]) == (2, 1.5)
+    assert (depth["plane_motion"], depth["max_coarse_planes"]) == (1.5, 192)
 
 
 def test_the_photometric_refinement_reaches_the_depth_and_remakes_the_maps(project, weights):
@@ -124,6 +126,7 @@ def test_interrupt_exits_130_and_keeps_what_was_finished(project, weights, monke
     (["--pixel-interval", "0"], ["--pixel-interval"]),
     (["--coarse-window", "-1"], ["--coarse-window"]),
     (["--far-planes", "-1"], ["--far-planes"]),
+    (["--plane-motion", "65"], ["--plane-motion"]),
     (["--ref", "nosuch.jpg"], ["nosuch.jpg", "registered"]),
     (["--ref", "0000.jpeg"], ["did you mean 0000.jpg"]),
 ])

@@ -130,3 +130,59 @@ def test_far_end_beyond_moves_the_far_end_by_plane_spacings_and_stops_at_the_cap
     # a 20x range: two inverse-depth spacings beyond 1/20 pass 1/depth = 0, so the cap holds
     assert far_end_beyond(1.0, 20.0, 48, 2.0, inverse=True) == FAR_END_CAP * 20.0
     assert far_end_beyond(1.0, 2.0, 48, 0.0, inverse=True) == 2.0
+
+
+def test_plane_motion_of_a_sideways_baseline_is_focal_times_baseline_times_the_inverse_step():
+    # x_src = x_ref + f b / d: from one inverse-depth plane to the next every pixel moves by
+    # f b (1/dmin - 1/dmax) / (D - 1), wherever it lands inside the source
+    from aacvp_cli.network.hypotheses import coarse_plane_motion
+
+    K = intrinsics(120.0, W, H)
+    pose = rigid(np.eye(3), [0.05, 0.0, 0.0])
+    planes = coarse_planes(torch.tensor([2.0]), torch.tensor([10.0]), 17, H, W, inverse=True)
+    [motion] = coarse_plane_motion(batch(K), [batch(K)], [batch(pose)], [(H, W)], planes)
+    assert abs(motion - 120.0 * 0.05 * (1 / 2.0 - 1 / 10.0) / 16) < 1e-4
+    # the same baseline in the other direction and a source that looks away change nothing
+    behind = rigid(rotation(0.0, np.pi, 0.0), [0.0, 0.0, 0.0])
+    mirror = rigid(np.eye(3), [-0.05, 0.0, 0.0])
+    [both] = coarse_plane_motion(batch(K), [batch(K)] * 3, [batch(pose), batch(mirror),
+                                                            batch(behind)], [(H, W)] * 3, planes)
+    assert abs(both - motion) < 1e-4
+    assert coarse_plane_motion(batch(K), [batch(K)], [batch(behind)], [(H, W)], planes) == [0.0]
+    # a batch: one motion per sample, each its own baseline's
+    poses = torch.cat([batch(pose), batch(rigid(np.eye(3), [0.0, 0.1, 0.0]))])
+    two = coarse_plane_motion(batch(K).expand(2, 3, 3), [batch(K).expand(2, 3, 3)], [poses],
+                              [(H, W)], planes.expand(2, -1, -1, -1))
+    assert abs(two[0] - motion) < 1e-4 and abs(two[1] - 2 * motion) < 1e-4
+
+
+def test_planes_for_motion_refines_the_spacing_in_steps_of_eight_up_to_the_cap():
+    from aacvp_cli.network.hypotheses import planes_for_motion
+
+    assert planes_for_motion(0.8, 48, 1.0, 192) == 48  # already fine enough
+    assert planes_for_motion(2.0, 48, 1.0, 192) == 96  # 1 + 47 * 2 = 95 -> 96
+    assert planes_for_motion(1.1, 48, 1.0, 192) == 56
+    assert planes_for_motion(4.2, 48, 1.0, 192) == 192  # capped
+    assert planes_for_motion(4.2, 48, 0.0, 192) == 48  # off
+    assert planes_for_motion(3.0, 48, 1.0, 32) == 48  # a cap below the count never lowers it
+
+
+def test_level_hypotheses_add_coarse_planes_only_where_the_sweep_moves_too_far():
+    from aacvp_cli.config import DepthConfig
+    from aacvp_cli.inference.predict import level_hypotheses
+    from aacvp_cli.network.model import LevelInputs
+
+    K = intrinsics(120.0, W, H)
+    features = torch.zeros(1, 8, H, W)
+    lo, hi = torch.tensor([2.0]), torch.tensor([10.0])
+
+    def planes(baseline: float, target: float) -> int:
+        pose = rigid(np.eye(3), [baseline, 0.0, 0.0])
+        inputs = LevelInputs(features, [features], batch(K), [batch(K)], [batch(pose)])
+        cfg = DepthConfig(inverse_depth=True, plane_motion=target)
+        return level_hypotheses(inputs, None, cfg, lo, hi).shape[1]
+
+    # 48 planes: 120 * b * 0.4 / 47 pixels per plane, 0.051 at b = 0.05, 1.02 at b = 1
+    assert planes(0.05, 1.0) == 48
+    assert planes(1.0, 0.0) == 48
+    assert planes(1.0, 0.5) == 8 * int(np.ceil((1 + 47 * 2 * 120 * 0.4 / 47) / 8))

@@ -96,3 +96,23 @@ def test_mode_expectation_stays_on_the_more_probable_of_two_surfaces():
     torch.testing.assert_close(around, torch.full((1, 2, 3), (0.1 * 2 + 0.4 * 3 + 0.1 * 4) / 0.6))
     torch.testing.assert_close(mode_expectation(prob, hyp, 0), torch.full((1, 2, 3), 3.0))
     torch.testing.assert_close(mode_expectation(prob, hyp, 11), plain)
+
+
+def test_plane_motion_gives_the_whole_batch_the_planes_of_its_widest_baseline():
+    # baseline 0.1 at depth 1-3, f = 60 at 80x64, coarse level 1/2: 30 * 0.1 * (2/3) / 47
+    # = 0.043 pixels per plane with 48 planes; twice that in the second sample
+    from aacvp_cli.config import DepthConfig
+
+    images, K, poses, lo, hi = _inputs(b=2)
+    poses[1, 1:, 0, 3] *= 2
+    model = AACVPMVSNet().eval()
+    with torch.inference_mode():
+        plain = model(images, K, poses, lo, hi, levels=1)
+        finer = model(images, K, poses, lo, hi, levels=1,
+                      depth_config=DepthConfig(plane_motion=0.02))
+        alone = model(images[:1], K[:1], poses[:1], lo[:1], hi[:1], levels=1,
+                      depth_config=DepthConfig(plane_motion=0.02))
+    assert plain["hypotheses"][-1].shape[1] == 48
+    # 1 + 47 * 0.085 / 0.02 = 201 -> capped at 192; the first sample alone: 1 + 47 * 2.13 -> 104
+    assert finer["hypotheses"][-1].shape[1] == 192
+    assert alone["hypotheses"][-1].shape[1] == 104
