@@ -21,6 +21,13 @@ import os
 from pathlib import Path
 
 
+def link_to(target: Path, link: Path) -> None:
+    """Make ``link`` a symbolic link to ``target``'s absolute path, replacing what is there."""
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    os.symlink(target.resolve(), link)
+
+
 def mix(src: Path, other: str, dst: Path) -> tuple[int, int]:
     """Write ``dst`` (see the module docstring); returns (images from SRC/images, from OTHER)."""
     names = sorted(p.name for p in (src / "images").iterdir() if p.is_file())
@@ -29,11 +36,7 @@ def mix(src: Path, other: str, dst: Path) -> tuple[int, int]:
         raise SystemExit(f"{src / other} lacks {len(missing)} of the images, e.g. {missing[0]}")
     (dst / "images").mkdir(parents=True, exist_ok=True)
     for index, name in enumerate(names):
-        target = (src / ("images" if index % 2 == 0 else other) / name).resolve()
-        link = dst / "images" / name
-        if link.is_symlink() or link.exists():
-            link.unlink()
-        os.symlink(target, link)
+        link_to(src / ("images" if index % 2 == 0 else other) / name, dst / "images" / name)
     sparse = dst / "sparse"
     if not sparse.exists():
         os.symlink((src / "sparse").resolve(), sparse)
