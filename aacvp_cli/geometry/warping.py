@@ -57,6 +57,13 @@ def project_hypotheses(
     return u.view(b, d, h, w), v.view(b, d, h, w), z.view(b, d, h, w)
 
 
+def inside_source(u: torch.Tensor, v: torch.Tensor, z: torch.Tensor, height: int, width: int,
+                  eps: float = 1e-6) -> torch.Tensor:
+    """True where a projection (``project_hypotheses``) is in front of the source camera and
+    inside its ``height`` x ``width`` image (pixel edges 0 to width, 0 to height)."""
+    return (z > eps) & (u >= 0) & (u <= width) & (v >= 0) & (v <= height)
+
+
 def warp_features(
     src_features: torch.Tensor,
     K_ref: torch.Tensor,
@@ -79,7 +86,7 @@ def warp_features(
     rot, trans = relative_projection(K_ref.float(), K_src.float(), src_from_ref.float())
     rays = reference_rays(rot, h, w, offset)
     u, v, z = project_hypotheses(rays, trans, depth.float())
-    mask = (z > 1e-6) & (u >= 0) & (u <= ws) & (v >= 0) & (v <= hs)
+    mask = inside_source(u, v, z, hs, ws)
     # Samples outside the source (or behind it) read a clamped border value that the mask
     # zeroes later; u, v stay finite because z is clamped to eps above.
     grid = torch.stack([2 * u / ws - 1, 2 * v / hs - 1], dim=-1).view(b, d * h, w, 2)

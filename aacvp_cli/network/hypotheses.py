@@ -13,7 +13,12 @@ import math
 import torch
 import torch.nn.functional as F
 
-from aacvp_cli.geometry.warping import reference_rays, relative_projection
+from aacvp_cli.geometry.warping import (
+    inside_source,
+    project_hypotheses,
+    reference_rays,
+    relative_projection,
+)
 
 #: ``far_end_beyond`` never moves the far end past this multiple of the range's own.
 FAR_END_CAP = 5.0
@@ -77,13 +82,11 @@ def coarse_plane_motion(
     for k_src, pose, (sh, sw) in zip(K_src, src_from_ref, src_sizes, strict=True):
         rot, trans = relative_projection(K_ref.float(), k_src.float(), pose.float())
         rays = reference_rays(rot, h, w).view(b, 3, h, w)[..., ::stride, ::stride]
-        rays = rays.reshape(b, 3, 1, -1)
-        proj = rays * depths[:, None, :, None] + trans[:, :, :, None]  # (B, 3, D, P)
-        z = proj[:, 2]
-        uv = proj[:, :2] / z.clamp(min=1e-9)[:, None]
-        u, v = uv[:, 0], uv[:, 1]
-        inside = (z > 1e-6) & (u >= 0) & (u <= sw) & (v >= 0) & (v <= sh)
-        step = torch.linalg.vector_norm(uv[:, :, 1:] - uv[:, :, :-1], dim=1)  # (B, D-1, P)
+        rays = rays.reshape(b, 3, -1)  # (B, 3, P)
+        sweep = depths[:, :, None, None].expand(-1, -1, 1, rays.shape[-1])  # (B, D, 1, P)
+        u, v, z = (t[:, :, 0] for t in project_hypotheses(rays, trans, sweep))  # (B, D, P)
+        inside = inside_source(u, v, z, sh, sw)
+        step = torch.hypot(u[:, 1:] - u[:, :-1], v[:, 1:] - v[:, :-1])  # (B, D-1, P)
         seen = inside[:, 1:] & inside[:, :-1] & torch.isfinite(step)
         total = total + torch.where(seen, step, torch.zeros_like(step))
         count = count + seen.float()
