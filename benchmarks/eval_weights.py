@@ -9,7 +9,7 @@ label-free sparse check (``eval sparse``, 4 digits) of the chosen projects, ever
 Extra ``reconstruct`` options (``--levels 3`` say) go after ``--``. Prints a Markdown table.
 
     python benchmarks/eval_weights.py W1.pt [W2.pt ...] --projects temple_ring dino_sparse_ring \
-        [--data ../shared/data] [--synth-scenes 4] [--synth-family clutter|object] \
+        [--data ../shared/data] [--synth-scenes 4] [--synth-family clutter|object|facade] \
         [--refs-per-project fox_opencv=10] [-- ...]
 """
 
@@ -64,7 +64,8 @@ def main() -> None:
                              "mixed_lighting.py's copies)")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--synth-scenes", type=int, default=4)
-    parser.add_argument("--synth-family", default="clutter", choices=("clutter", "object"),
+    parser.add_argument("--synth-family", default="clutter",
+                        choices=("clutter", "object", "facade"),
                         help="which family of held-out synthetic scenes (aacvp synth --family)")
     parser.add_argument("--refs-per-project", nargs="*", default=[],
                         help="NAME=COUNT: spread references of that project only")

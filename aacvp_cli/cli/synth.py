@@ -60,8 +60,9 @@ def register(app: typer.Typer) -> None:
             typer.Option("--depth-format", help="pfm (float32) or png16 (16-bit PNG + scale)."),
         ] = SYNTH.depth_format,
         family: Annotated[
-            str, typer.Option("--family", help="clutter (a room full of objects, wide lenses) "
-                              "or object (one object on black, long lenses on a ring).")
+            str, typer.Option("--family", help="clutter (a room full of objects, wide lenses), "
+                              "object (one object on black, long lenses on a ring) or facade "
+                              "(rooms and buildings with nothing near the lens).")
         ] = SYNTH.family,
     ) -> None:
         """Generate synthetic scenes with exact depth: images/, sparse/0/, gt_depth/ each.

@@ -50,6 +50,10 @@ def train_command(
         "--object-scenes", min=0, help="Single-object scenes (one object on black, long lenses "
         "on a ring, half of them nearly texture-less) added to the synthetic ones.")
     ] = TRAIN.object_scenes,
+    facade_scenes: Annotated[int, typer.Option(
+        "--facade-scenes", min=0, help="Scenes of rooms and buildings with nothing near the lens "
+        "(depth ranges of about 2-8x, as photographs have) added to the synthetic ones.")
+    ] = TRAIN.facade_scenes,
     precision: Annotated[str, typer.Option("--precision", help="auto (bf16 where the CPU or GPU "
                          "runs it natively), bf16 or fp32.")] = TRAIN.precision,
     val_every: Annotated[int, typer.Option("--val-every", min=1)] = TRAIN.val_every,
@@ -149,6 +153,7 @@ def train_command(
         levels=levels, num_views=views, size=_parse_size(size), precision=precision,
         checkpoint_minutes=checkpoint_minutes, val_every=val_every, val_scenes=val_scenes,
         seed=seed, device=device, train_scenes=scenes, object_scenes=object_scenes,
+        facade_scenes=facade_scenes,
         max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
         coarse_ce=coarse_ce, min_visible=min_visible, min_visible_from=min_visible_from,

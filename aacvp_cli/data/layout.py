@@ -112,9 +112,9 @@ def _clearance(kind, world, origin, axis, centres) -> np.ndarray:
     return np.linalg.norm(centres - origin, axis=1) - radius
 
 
-def _place(rng, kind, vertices, length, centres, anchor):
+def _place(rng, kind, vertices, length, centres, anchor, near: float = NEAR):
     """World rotation and origin for an object at ``anchor`` (dropped to the floor for some),
-    or None if it would come too close to a camera."""
+    or None if it would come closer than ``near`` to a camera."""
     floor_kinds = ("box", "cylinder", "extrusion", "pole")
     on_floor = kind == "terrain" or (kind in floor_kinds and rng.random() < 0.4)
     rotation = yaw(rng.uniform(0, 2 * np.pi)) if on_floor else random_rotation(rng)
@@ -125,23 +125,26 @@ def _place(rng, kind, vertices, length, centres, anchor):
         origin[2] += shift
         world[:, 2] += shift
     axis = rotation[:, 2] * length
-    if np.any(_clearance(kind, world, origin, axis, centres) < NEAR):
+    if np.any(_clearance(kind, world, origin, axis, centres) < near):
         return None
     return rotation, origin
 
 
-def frustum_points(rng, centres, cam_from_world, tan_half, count: int) -> np.ndarray:
-    """(count, 3) random points inside the view frusta at 0.3 to 1.6 units from the cameras."""
+def frustum_points(rng, centres, cam_from_world, tan_half, count: int,
+                   reach: tuple[float, float] = (0.3, 1.6)) -> np.ndarray:
+    """(count, 3) random points inside the view frusta at ``reach`` units from the cameras
+    (z-depth, log-uniform)."""
     view = rng.integers(len(centres), size=count)
     xy = rng.uniform(-0.9, 0.9, (count, 2)) * tan_half
-    depth = np.exp(rng.uniform(np.log(0.3), np.log(1.6), count))
+    depth = np.exp(rng.uniform(np.log(reach[0]), np.log(reach[1]), count))
     rays = np.column_stack([xy, np.ones(count)]) * depth[:, None]
     rotation = cam_from_world[view, :3, :3]
     return centres[view] + np.einsum("nji,nj->ni", rotation, rays)
 
 
-def random_objects(rng, centres, view_points, count: int) -> list[tuple]:
-    """``count`` attempts at random objects: list of (world vertices, triangles, SceneObject)."""
+def random_objects(rng, centres, view_points, count: int, near: float = NEAR) -> list[tuple]:
+    """``count`` attempts at random objects: list of (world vertices, triangles, SceneObject),
+    none closer than ``near`` to a point of ``centres``."""
     parts = []
     for _ in range(count):
         kind = OBJECT_KINDS[rng.choice(len(OBJECT_KINDS), p=OBJECT_WEIGHTS)]
@@ -151,7 +154,7 @@ def random_objects(rng, centres, view_points, count: int) -> list[tuple]:
         size = min(float(np.exp(rng.uniform(np.log(0.05), np.log(0.45)))), max(reach, 0.05))
         (vertices, triangles), scale = _shape(rng, kind, size)
         vertices = vertices * scale
-        placed = _place(rng, kind, vertices, scale[2], centres, anchor)
+        placed = _place(rng, kind, vertices, scale[2], centres, anchor, near)
         if placed is None:
             continue
         rotation, origin = placed
@@ -160,9 +163,11 @@ def random_objects(rng, centres, view_points, count: int) -> list[tuple]:
     return parts
 
 
-def room(rng: np.random.Generator, centres: np.ndarray, target: np.ndarray) -> list[tuple]:
-    """Six textured walls around the cameras and the target: a room, or a far backdrop."""
-    outdoor = rng.random() < 0.3
+def room(rng: np.random.Generator, centres: np.ndarray, target: np.ndarray,
+         outdoor_share: float = 0.3) -> list[tuple]:
+    """Six textured walls around the cameras and the target: a room, or (``outdoor_share`` of
+    the time) a far backdrop."""
+    outdoor = rng.random() < outdoor_share
     far = rng.uniform(3.0, 8.0) if outdoor else 1.0
     low = np.minimum(centres.min(0), target) - rng.uniform(0.3, 1.2, 3) * [far, 1.0, far]
     high = np.maximum(centres.max(0), target) + rng.uniform(0.4, 2.5, 3) * far
@@ -181,20 +186,24 @@ def room(rng: np.random.Generator, centres: np.ndarray, target: np.ndarray) -> l
     return parts
 
 
-def build_world(rng, cam_from_world, K, size: tuple[int, int], target) -> World:
+def build_world(rng, cam_from_world, K, size: tuple[int, int], target,
+                near: float = NEAR, reach: tuple[float, float] = (0.3, 1.6),
+                outdoor_share: float = 0.3) -> World:
     """Room plus 12 to 45 object attempts, placed where the cameras look.
 
-    ``cam_from_world`` (V, 4, 4), ``K`` (3, 3), ``size`` = (W, H), ``target`` (3,).
+    ``cam_from_world`` (V, 4, 4), ``K`` (3, 3), ``size`` = (W, H), ``target`` (3,). Objects
+    keep ``near`` from every camera and are anchored at ``reach`` units in front of one;
+    ``outdoor_share`` of the rooms are far backdrops (see ``room``).
     """
     width, height = size
     centres = camera_centres(cam_from_world)
     key_position = _key_light(rng, centres, target)
     tan_half = np.array([0.5 * width / K[0, 0], 0.5 * height / K[1, 1]])
-    view_points = frustum_points(rng, centres, cam_from_world, tan_half, 256)
-    parts = room(rng, centres, target)
+    view_points = frustum_points(rng, centres, cam_from_world, tan_half, 256, reach)
+    parts = room(rng, centres, target, outdoor_share)
     # Objects keep clear of the key light too, so it never sits inside one.
     keep_clear = np.vstack([centres, key_position])
-    parts += random_objects(rng, keep_clear, view_points, int(rng.integers(12, 46)))
+    parts += random_objects(rng, keep_clear, view_points, int(rng.integers(12, 46)), near)
     light = rng.normal(size=3)
     light[2] = abs(light[2]) + 0.5
     ambient = float(rng.uniform(0.1, 0.35))

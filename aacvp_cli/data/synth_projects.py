@@ -20,7 +20,7 @@ log = logging.getLogger(__name__)
 
 IMAGE_FORMATS = ("png", "jpg")
 DEPTH_FORMATS = ("pfm", "png16")
-FAMILIES = ("clutter", "object")  # data.synthetic.FAMILIES, without importing open3d
+FAMILIES = ("clutter", "object", "facade")  # data.synthetic.FAMILIES, without importing open3d
 
 
 @dataclass
@@ -50,7 +50,7 @@ def check_config(config: SynthConfig) -> None:
     if config.depth_format not in DEPTH_FORMATS:
         raise InputError(f"--depth-format must be pfm or png16 (got '{config.depth_format}').")
     if config.family not in FAMILIES:
-        raise InputError(f"--family must be clutter or object (got '{config.family}').")
+        raise InputError(f"--family must be one of {', '.join(FAMILIES)} (got '{config.family}').")
 
 
 def _prepare(out: Path) -> Path:

@@ -28,8 +28,13 @@ from aacvp_cli.io.colmap_writer import write_sparse_model
 METRES_PER_UNIT = (0.8, 12.0)
 GENERATOR_VERSION = 1
 #: ``clutter``: a room or backdrop full of objects, wide-angle cameras; ``object``: one
-#: compound object on a black background (or a floor), long lenses on a ring around it.
-FAMILIES = ("clutter", "object")
+#: compound object on a black background (or a floor), long lenses on a ring around it;
+#: ``facade``: the clutter family with nothing near the lens and no far backdrop, so that
+#: its depth ranges (about 2-8x) are those of photographed rooms and buildings.
+FAMILIES = ("clutter", "object", "facade")
+#: ``facade``: nothing closer to a camera than a share of the camera-to-target distance drawn
+#: log-uniformly from this range (the clutter family: 0.15, ``layout.NEAR``).
+FACADE_NEAR = (0.3, 0.65)
 
 
 @dataclass
@@ -76,6 +81,12 @@ def generate_scene(
         tan_half = min(0.5 * size[0] / K[0, 0], 0.5 * size[1] / K[1, 1])
         cam_from_world, target = ring_rig(geometry, num_views, tan_half)
         world = build_object_world(geometry, cam_from_world, K, size, target)
+    elif family == "facade":
+        K = random_intrinsics(geometry, *size)
+        cam_from_world, target = random_rig(geometry, num_views)
+        near = float(np.exp(geometry.uniform(*np.log(FACADE_NEAR))))
+        world = build_world(geometry, cam_from_world, K, size, target, near=near,
+                            reach=(1.5 * near, 1.6), outdoor_share=0.0)
     else:
         K = random_intrinsics(geometry, *size)
         cam_from_world, target = random_rig(geometry, num_views)

@@ -44,6 +44,7 @@ class TrainConfig:
     val_scenes: int = 16
     train_scenes: int = 2000
     object_scenes: int = 0  # single-object scenes (``family="object"``) added to the cache
+    facade_scenes: int = 0  # narrow-range scenes (``family="facade"``) added to the cache
     max_minutes: float | None = None  # stop (and save) after this wall time
     init_weights: Path | None = None  # start a new run from these weights (fresh optimizer)
     keep_checkpoints: bool = False  # also keep every validated checkpoint as iter_NNNNNN.pt

@@ -329,7 +329,8 @@ def _fill_families(cache: Path, todo: list[tuple[str, list[int]]], views: int,
 
 def start_generator(cfg: TrainConfig) -> mp.Process | None:
     """Start filling the training cache in the background when scenes are missing."""
-    wanted = (("clutter", cfg.train_scenes), ("object", cfg.object_scenes))
+    wanted = (("clutter", cfg.train_scenes), ("object", cfg.object_scenes),
+              ("facade", cfg.facade_scenes))
     todo = [(family, missing_seeds(cfg.cache_dir, range(count), family))
             for family, count in wanted]
     todo = [(family, seeds) for family, seeds in todo if seeds]
