@@ -122,6 +122,11 @@ def train_command(
         "poses are: each sample turns every source camera by a random rotation that moves its "
         "image by up to this many pixels (root mean square; 0: exact poses).")
     ] = TRAIN.pose_noise,
+    relight: Annotated[float, typer.Option(
+        "--relight", help="Train with the light changing between views, as photographs taken "
+        "hours apart have it: each view gets its own smooth gain field, tint and soft shadow "
+        "edge, log gains of about this standard deviation (0.3 is strong; 0: off).")
+    ] = TRAIN.relight,
     coarse_spacing: Annotated[str, typer.Option(
         "--coarse-spacing", help="Coarse planes uniform in inverse depth or in depth "
         "(recorded in the checkpoint, used again at inference).")
@@ -157,7 +162,8 @@ def train_command(
         max_minutes=max_minutes,
         init_weights=init, loss_units=loss_units, keep_checkpoints=keep_checkpoints,
         coarse_ce=coarse_ce, min_visible=min_visible, min_visible_from=min_visible_from,
-        far_planes=far_planes, pose_noise=pose_noise, layout=layout, grad_clip=grad_clip,
+        far_planes=far_planes, pose_noise=pose_noise, relight=relight, layout=layout,
+        grad_clip=grad_clip,
         coarse_planes=coarse_planes, plane_motion=plane_motion,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,

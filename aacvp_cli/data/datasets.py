@@ -96,6 +96,11 @@ class SampleConfig:
     #: sample's resolution) and turns every source camera about its centre by a random rotation
     #: of that size (the images stay the exact ones; 0: exact poses, no random draw).
     pose_noise: float = 0.0
+    #: Lighting that changes between views, as photographs taken hours apart have it (the
+    #: pavilion's midday and sunset renders): every view's image is multiplied by its own
+    #: smooth gain field, overall gain, tint and, half the time, a soft shadow edge, each a log
+    #: gain of about this standard deviation (``relight``; 0: off, no random draw).
+    relight: float = 0.0
 
 
 def load_scene_arrays(path: Path) -> dict[str, np.ndarray]:
@@ -162,6 +167,27 @@ def _colour_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(img, 0, 1).astype(np.float32)
 
 
+def relight(image: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndarray:
+    """``image`` (H, W, 3) float in [0, 1] under another light: multiplied by a smooth random
+    gain field (a 3 x 3 grid of log gains of standard deviation ``strength``, bicubic), an
+    overall gain and a per-channel tint (``strength / 2``) and, half the time, a soft shadow
+    edge across the view (up to about ``2 strength`` darker). Returns float32 in [0, 1]."""
+    height, width = image.shape[:2]
+    grid = rng.normal(0.0, strength, (3, 3)).astype(np.float32)
+    log_gain = cv2.resize(grid, (width, height), interpolation=cv2.INTER_CUBIC)
+    log_gain += np.float32(rng.normal(0.0, 0.5 * strength))  # colour jitter sets exposure too
+    if rng.random() < 0.5:
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        rows, cols = np.mgrid[0:height, 0:width].astype(np.float32)
+        offset = (cols - rng.uniform(0, width)) * np.cos(angle) + \
+            (rows - rng.uniform(0, height)) * np.sin(angle)
+        softness = rng.uniform(0.02, 0.2) * max(width, height)
+        log_gain -= np.float32(abs(rng.normal(0.0, 2.0 * strength))) / (
+            1.0 + np.exp(-offset / softness))
+    tint = np.exp(rng.normal(0.0, 0.5 * strength, 3)).astype(np.float32)
+    return np.clip(image * np.exp(log_gain)[..., None] * tint, 0.0, 1.0).astype(np.float32)
+
+
 def noisy_source_poses(poses: np.ndarray, Ks: list[np.ndarray], pixels: float,
                        rng: np.random.Generator) -> np.ndarray:
     """``poses`` (V, 4, 4), reference first, with every source turned about its centre by a
@@ -226,6 +252,11 @@ def make_sample(
         if cfg.min_visible_from > 0:
             keep |= range_position(depth, dmin, dmax) < cfg.min_visible_from
         depth = np.where(keep, depth, 0.0).astype(depth.dtype)
+    if cfg.relight > 0:
+        # Its own generator, as for the pose noise below: the same batches as without it.
+        light_rng = np.random.default_rng([ref, *sources, x0, y0, int(scale * 1e9), 1])
+        images = [relight(np.asarray(img, np.float32), cfg.relight, light_rng)
+                  for img in images]
     poses = arrays["cam_from_world"][[ref] + sources]
     if cfg.pose_noise > 0:
         # Its own generator, seeded by this sample's draw: ``rng`` draws the same scenes,

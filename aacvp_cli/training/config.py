@@ -61,6 +61,7 @@ class TrainConfig:
     coarse_ce: float = 0.0  # weight of the coarse planes' cross-entropy (losses.py; 0: off)
     far_planes: float = 0.0  # coarse planes this many spacings beyond the range (hypotheses.py)
     pose_noise: float = 0.0  # sources' pose error, up to this many pixels (data/datasets.py)
+    relight: float = 0.0  # each view its own light, log gains of this std (data/datasets.py)
     layout: str = "auto"  # memory layout, see LAYOUTS
     grad_clip: float = GRAD_CLIP  # gradient norm each update is clipped to
     coarse_planes: int = DepthConfig.coarse_planes  # planes of the coarse sweep (--planes C,8)
@@ -82,6 +83,8 @@ class TrainConfig:
         if not 0.0 <= self.pose_noise <= 20.0:
             raise InputError("--pose-noise must be between 0 and 20 pixels, not "
                              f"{self.pose_noise}.")
+        if not 0.0 <= self.relight <= 1.0:
+            raise InputError(f"--relight must be between 0 and 1, not {self.relight}.")
         if self.loss_units not in LOSS_UNITS:
             raise InputError(f"loss units must be one of {', '.join(LOSS_UNITS)}, "
                              f"not {self.loss_units!r}.")

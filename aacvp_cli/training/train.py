@@ -248,12 +248,14 @@ class Trainer:
         real = bool(self.real_paths) and self.cfg.real_share > 0 and (
             self.rng.random() < self.cfg.real_share)
         photometric = real and self.cfg.photometric > 0
-        # The photometric term needs each view's true brightness: no colour jitter then.
+        # The photometric term needs each view's true brightness: no colour jitter or
+        # relighting then.
         sample_cfg = SampleConfig(self.cfg.num_views, self.cfg.size,
                                   colour_jitter=not photometric,
                                   min_visible=self.cfg.min_visible,
                                   min_visible_from=self.cfg.min_visible_from,
-                                  pose_noise=self.cfg.pose_noise)
+                                  pose_noise=self.cfg.pose_noise,
+                                  relight=0.0 if photometric else self.cfg.relight)
         while len(samples) < self.cfg.batch_size:
             try:
                 samples.append(make_sample(self._draw_scene(real), sample_cfg, self.rng))

@@ -25,13 +25,14 @@ def test_recipe_options_reach_the_training_config(tmp_path, monkeypatch):
                  "--coarse-ce", "0.5", "--min-visible", "2", "--far-planes", "2",
                  "--min-visible-from", "0.9", "--device", "cpu", "--source-weights",
                  "--pose-noise", "1.5", "--grad-clip", "40",
-                 "--coarse-planes", "96")
+                 "--coarse-planes", "96", "--relight", "0.3", "--facade-scenes", "40")
     assert result.exit_code == 0, result.output
     cfg = seen["cfg"]
     assert cfg.coarse_ce == 0.5 and cfg.min_visible == 2 and cfg.far_planes == 2.0
     assert cfg.min_visible_from == 0.9 and cfg.device == "cpu" and cfg.pose_noise == 1.5
     assert cfg.network.source_weights and cfg.grad_clip == 40.0
     assert cfg.coarse_planes == 96
+    assert cfg.relight == 0.3 and cfg.facade_scenes == 40
 
 
 @pytest.mark.parametrize("validated", [True, False])
@@ -69,6 +70,10 @@ def test_negative_weights_are_refused(tmp_path):
 def test_a_negative_pose_noise_is_one_sentence(tmp_path):
     assert_input_error(run("train", "--out", tmp_path / "run", "--pose-noise", "-1"),
                        "--pose-noise")
+
+
+def test_a_relight_out_of_range_is_one_sentence(tmp_path):
+    assert_input_error(run("train", "--out", tmp_path / "run", "--relight", "1.5"), "--relight")
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

@@ -151,6 +151,35 @@ def test_pose_noise_turns_only_the_sources(cached):
         assert np.allclose(-a[:3, :3].T @ a[:3, 3], -b[:3, :3].T @ b[:3, 3], atol=1e-4)
 
 
+def test_relight_changes_only_the_images_and_not_the_draw(cached):
+    """--relight: the same draw's depth, poses and crop; every view's image changes by a
+    spatially varying gain (not one factor), stays in [0, 1], and the caller's generator ends
+    where it does without it (a run and its control draw the same batches)."""
+    rng_plain, rng_lit = np.random.default_rng(8), np.random.default_rng(8)
+    plain = make_sample(cached, SampleConfig(3, (64, 48)), rng_plain)
+    lit = make_sample(cached, SampleConfig(3, (64, 48), relight=0.3), rng_lit)
+    assert rng_plain.random() == rng_lit.random()
+    assert torch.equal(plain["depth"], lit["depth"])
+    assert torch.equal(plain["cam_from_world"], lit["cam_from_world"])
+    assert lit["images"].min() >= 0 and lit["images"].max() <= 1
+    for view in range(3):
+        a, b = plain["images"][view], lit["images"][view]
+        bright = (a > 0.05) & (a < 0.6) & (b < 0.99)  # away from black and from clipping
+        ratio = (b[bright] / a[bright]).log()
+        assert ratio.abs().mean() > 0.02, "the light changed"
+        assert ratio.std() > 0.05, "by a field across the view, not one gain"
+
+
+def test_relight_gain_grows_with_strength():
+    from aacvp_cli.data.datasets import relight
+
+    image = np.full((48, 64, 3), 0.3, np.float32)
+    spread = [np.mean([np.abs(np.log(relight(image, s, np.random.default_rng(k)) / 0.3)).mean()
+                       for k in range(20)]) for s in (0.05, 0.3)]
+    assert spread[0] < 0.5 * spread[1]
+    assert np.array_equal(relight(image, 0.0, np.random.default_rng(0)), image)
+
+
 def test_noisy_source_poses_shift_the_image_by_the_asked_pixels():
     """The root mean square image-centre shift over many draws is the asked size."""
     from aacvp_cli.data.datasets import noisy_source_poses
