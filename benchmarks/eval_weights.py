@@ -28,6 +28,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(REPO))
 
+from aacvp_cli.data.synth_projects import FAMILIES as SYNTH_FAMILIES  # noqa: E402
 from aacvp_cli.evaluation.confidence import sparsification  # noqa: E402
 from benchmarks.bench_confidence import pooled  # noqa: E402
 from benchmarks.error_breakdown import collect  # noqa: E402
@@ -64,8 +65,7 @@ def main() -> None:
                              "mixed_lighting.py's copies)")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--synth-scenes", type=int, default=4)
-    parser.add_argument("--synth-family", default="clutter",
-                        choices=("clutter", "object", "facade"),
+    parser.add_argument("--synth-family", default="clutter", choices=SYNTH_FAMILIES,
                         help="which family of held-out synthetic scenes (aacvp synth --family)")
     parser.add_argument("--refs-per-project", nargs="*", default=[],
                         help="NAME=COUNT: spread references of that project only")

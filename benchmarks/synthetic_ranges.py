@@ -22,7 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from aacvp_cli.data.datasets import reference_depth_range  # noqa: E402
+from aacvp_cli.data.datasets import reference_depth_range, scene_arrays  # noqa: E402
 from aacvp_cli.data.synthetic import FAMILIES, generate_scene  # noqa: E402
 from aacvp_cli.network.hypotheses import coarse_plane_motion, coarse_planes  # noqa: E402
 
@@ -33,9 +33,7 @@ REFERENCES = (0, 3, 6)
 def scene_rows(seed: int, family: str) -> list[tuple[float, float]]:
     """(range max / min, coarse pixels per plane) of each reference of one scene."""
     scene = generate_scene(seed, 8, SIZE, supersample=1, family=family)
-    arrays = {"track_lengths": np.array([len(t) for t in scene.tracks]),
-              "track_views": np.concatenate(scene.tracks), "points": scene.points,
-              "cam_from_world": scene.cam_from_world, "depths": scene.depths}
+    arrays = scene_arrays(scene)
     rows = []
     for ref in REFERENCES:
         sources = [v for v in (ref - 1, ref + 1) if 0 <= v < len(scene.names)]

@@ -43,24 +43,23 @@ def cache_scene(cache: Path, seed: int, num_views: int, size: tuple[int, int],
     if path.exists():
         return path
     scene = generate_scene(seed, num_views, size, family=family)
+    with atomic_open(path, "wb") as handle:
+        np.savez_compressed(handle, **scene_arrays(scene))
+    return path
+
+
+def scene_arrays(scene) -> dict[str, np.ndarray]:
+    """The arrays a cache file holds for a ``data.synthetic.SyntheticScene`` (what
+    ``load_scene_arrays`` returns): its images, depths, cameras, points, flattened tracks and
+    view scores."""
     centers = np.stack([-(t[:3, :3].T @ t[:3, 3]) for t in scene.cam_from_world])
     scores, shared = score_matrix(scene.points, scene.tracks, centers)
     lengths = np.array([len(t) for t in scene.tracks], np.int64)
     flat = np.concatenate(scene.tracks) if scene.tracks else np.zeros(0, np.int64)
-    with atomic_open(path, "wb") as handle:
-        np.savez_compressed(
-            handle,
-            images=scene.images,
-            depths=scene.depths.astype(np.float32),
-            K=scene.K,
-            cam_from_world=scene.cam_from_world,
-            points=scene.points,
-            track_lengths=lengths,
-            track_views=flat.astype(np.int64),
-            scores=scores,
-            shared=shared,
-        )
-    return path
+    return {"images": scene.images, "depths": scene.depths.astype(np.float32), "K": scene.K,
+            "cam_from_world": scene.cam_from_world, "points": scene.points,
+            "track_lengths": lengths, "track_views": flat.astype(np.int64),
+            "scores": scores, "shared": shared}
 
 
 def list_cached(cache: Path) -> list[Path]:
@@ -98,8 +97,8 @@ class SampleConfig:
     pose_noise: float = 0.0
     #: Lighting that changes between views, as photographs taken hours apart have it (the
     #: pavilion's midday and sunset renders): every view's image is multiplied by its own
-    #: smooth gain field, overall gain, tint and, half the time, a soft shadow edge, each a log
-    #: gain of about this standard deviation (``relight``; 0: off, no random draw).
+    #: smooth gain field (log gains of this standard deviation), overall gain and tint (half
+    #: of it) and, half the time, a soft shadow edge (``relight``; 0: off, no random draw).
     relight: float = 0.0
 
 
@@ -188,6 +187,14 @@ def relight(image: np.ndarray, strength: float, rng: np.random.Generator) -> np.
     return np.clip(image * np.exp(log_gain)[..., None] * tint, 0.0, 1.0).astype(np.float32)
 
 
+def _draw_rng(ref: int, sources: list[int], x0: int, y0: int, scale: float,
+              *stream: int) -> np.random.Generator:
+    """A generator of its own for an augmentation (pose noise; relighting: ``stream`` 1),
+    seeded by this sample's draw: the caller's ``rng`` draws the same scenes, views and crops
+    with and without it, so a run and its control see equal batches."""
+    return np.random.default_rng([ref, *sources, x0, y0, int(scale * 1e9), *stream])
+
+
 def noisy_source_poses(poses: np.ndarray, Ks: list[np.ndarray], pixels: float,
                        rng: np.random.Generator) -> np.ndarray:
     """``poses`` (V, 4, 4), reference first, with every source turned about its centre by a
@@ -253,15 +260,12 @@ def make_sample(
             keep |= range_position(depth, dmin, dmax) < cfg.min_visible_from
         depth = np.where(keep, depth, 0.0).astype(depth.dtype)
     if cfg.relight > 0:
-        # Its own generator, as for the pose noise below: the same batches as without it.
-        light_rng = np.random.default_rng([ref, *sources, x0, y0, int(scale * 1e9), 1])
+        light_rng = _draw_rng(ref, sources, x0, y0, scale, 1)
         images = [relight(np.asarray(img, np.float32), cfg.relight, light_rng)
                   for img in images]
     poses = arrays["cam_from_world"][[ref] + sources]
     if cfg.pose_noise > 0:
-        # Its own generator, seeded by this sample's draw: ``rng`` draws the same scenes,
-        # views and crops with and without noise, so a run and its control see equal batches.
-        noise_rng = np.random.default_rng([ref, *sources, x0, y0, int(scale * 1e9)])
+        noise_rng = _draw_rng(ref, sources, x0, y0, scale)
         poses = noisy_source_poses(poses, Ks, cfg.pose_noise * float(noise_rng.random()),
                                    noise_rng)
     return {

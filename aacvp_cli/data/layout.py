@@ -18,6 +18,10 @@ OBJECT_KINDS = ("box", "sphere", "cylinder", "torus", "terrain", "extrusion", "p
 OBJECT_WEIGHTS = (0.2, 0.14, 0.13, 0.1, 0.1, 0.13, 0.13, 0.07)
 #: Nothing comes closer to a camera centre than this (canonical units).
 NEAR = 0.15
+#: Objects are anchored at z-depths in this range in front of a camera (canonical units).
+REACH = (0.3, 1.6)
+#: Share of the rooms that are far backdrops instead (``room``).
+OUTDOOR_SHARE = 0.3
 
 
 @dataclass
@@ -131,7 +135,7 @@ def _place(rng, kind, vertices, length, centres, anchor, near: float = NEAR):
 
 
 def frustum_points(rng, centres, cam_from_world, tan_half, count: int,
-                   reach: tuple[float, float] = (0.3, 1.6)) -> np.ndarray:
+                   reach: tuple[float, float] = REACH) -> np.ndarray:
     """(count, 3) random points inside the view frusta at ``reach`` units from the cameras
     (z-depth, log-uniform)."""
     view = rng.integers(len(centres), size=count)
@@ -164,7 +168,7 @@ def random_objects(rng, centres, view_points, count: int, near: float = NEAR) ->
 
 
 def room(rng: np.random.Generator, centres: np.ndarray, target: np.ndarray,
-         outdoor_share: float = 0.3) -> list[tuple]:
+         outdoor_share: float = OUTDOOR_SHARE) -> list[tuple]:
     """Six textured walls around the cameras and the target: a room, or (``outdoor_share`` of
     the time) a far backdrop."""
     outdoor = rng.random() < outdoor_share
@@ -187,8 +191,8 @@ def room(rng: np.random.Generator, centres: np.ndarray, target: np.ndarray,
 
 
 def build_world(rng, cam_from_world, K, size: tuple[int, int], target,
-                near: float = NEAR, reach: tuple[float, float] = (0.3, 1.6),
-                outdoor_share: float = 0.3) -> World:
+                near: float = NEAR, reach: tuple[float, float] = REACH,
+                outdoor_share: float = OUTDOOR_SHARE) -> World:
     """Room plus 12 to 45 object attempts, placed where the cameras look.
 
     ``cam_from_world`` (V, 4, 4), ``K`` (3, 3), ``size`` = (W, H), ``target`` (3,). Objects

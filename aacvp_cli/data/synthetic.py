@@ -18,7 +18,7 @@ import numpy as np
 
 from aacvp_cli.data.cameras import OBJECT_FOV_RANGE, random_intrinsics, random_rig, ring_rig
 from aacvp_cli.data.gt_depth import write_gt_depths
-from aacvp_cli.data.layout import build_object_world, build_world
+from aacvp_cli.data.layout import REACH, build_object_world, build_world
 from aacvp_cli.data.render import Renderer, expose
 from aacvp_cli.data.sparse import sample_points
 from aacvp_cli.io.atomic import atomic_write_bytes, atomic_write_text
@@ -81,16 +81,14 @@ def generate_scene(
         tan_half = min(0.5 * size[0] / K[0, 0], 0.5 * size[1] / K[1, 1])
         cam_from_world, target = ring_rig(geometry, num_views, tan_half)
         world = build_object_world(geometry, cam_from_world, K, size, target)
-    elif family == "facade":
-        K = random_intrinsics(geometry, *size)
-        cam_from_world, target = random_rig(geometry, num_views)
-        near = float(np.exp(geometry.uniform(*np.log(FACADE_NEAR))))
-        world = build_world(geometry, cam_from_world, K, size, target, near=near,
-                            reach=(1.5 * near, 1.6), outdoor_share=0.0)
     else:
         K = random_intrinsics(geometry, *size)
         cam_from_world, target = random_rig(geometry, num_views)
-        world = build_world(geometry, cam_from_world, K, size, target)
+        placement = {}
+        if family == "facade":
+            near = float(np.exp(geometry.uniform(*np.log(FACADE_NEAR))))
+            placement = {"near": near, "reach": (1.5 * near, REACH[1]), "outdoor_share": 0.0}
+        world = build_world(geometry, cam_from_world, K, size, target, **placement)
     scale = float(np.exp(geometry.uniform(*np.log(METRES_PER_UNIT))))
     renderer = Renderer(world)
     images, depths = _render_views(renderer, K, cam_from_world, size, supersample, sensor)

@@ -134,14 +134,21 @@ def test_loss_is_scale_free_and_metrics_are_exact(units):
     assert metrics["within_1pct"] == 0.0
 
 
+def _with_and_without(cached, seed: int, **augmentation) -> tuple[dict, dict]:
+    """The sample of one draw without and with ``augmentation`` (SampleConfig fields); asserts
+    that the caller's generator ends in the same state either way (equal batches)."""
+    rngs = np.random.default_rng(seed), np.random.default_rng(seed)
+    plain = make_sample(cached, SampleConfig(3, (64, 48)), rngs[0])
+    changed = make_sample(cached, SampleConfig(3, (64, 48), **augmentation), rngs[1])
+    assert rngs[0].random() == rngs[1].random()
+    return plain, changed
+
+
 def test_pose_noise_turns_only_the_sources(cached):
     """--pose-noise: the same draw's images, depth and reference pose; each source turned
     about its centre; the caller's generator ends where it does without noise (a run and its
     control draw the same batches)."""
-    rng_exact, rng_noisy = np.random.default_rng(5), np.random.default_rng(5)
-    exact = make_sample(cached, SampleConfig(3, (64, 48)), rng_exact)
-    noisy = make_sample(cached, SampleConfig(3, (64, 48), pose_noise=3.0), rng_noisy)
-    assert rng_exact.random() == rng_noisy.random()
+    exact, noisy = _with_and_without(cached, 5, pose_noise=3.0)
     assert torch.equal(exact["images"], noisy["images"])
     assert torch.equal(exact["depth"], noisy["depth"])
     assert torch.equal(exact["cam_from_world"][0], noisy["cam_from_world"][0])
@@ -155,10 +162,7 @@ def test_relight_changes_only_the_images_and_not_the_draw(cached):
     """--relight: the same draw's depth, poses and crop; every view's image changes by a
     spatially varying gain (not one factor), stays in [0, 1], and the caller's generator ends
     where it does without it (a run and its control draw the same batches)."""
-    rng_plain, rng_lit = np.random.default_rng(8), np.random.default_rng(8)
-    plain = make_sample(cached, SampleConfig(3, (64, 48)), rng_plain)
-    lit = make_sample(cached, SampleConfig(3, (64, 48), relight=0.3), rng_lit)
-    assert rng_plain.random() == rng_lit.random()
+    plain, lit = _with_and_without(cached, 8, relight=0.3)
     assert torch.equal(plain["depth"], lit["depth"])
     assert torch.equal(plain["cam_from_world"], lit["cam_from_world"])
     assert lit["images"].min() >= 0 and lit["images"].max() <= 1
