@@ -232,6 +232,14 @@ class MeshConfig:
         return asdict(self)
 
 
+#: Procedural scene families (``data.synthetic.generate_scene``): ``clutter``, a room or
+#: backdrop full of objects, wide-angle cameras; ``object``, one compound object on a black
+#: background (or a floor), long lenses on a ring around it; ``facade``, the clutter family with
+#: nothing near the lens and no far backdrop, so that its depth ranges (about 2-8x) are those of
+#: photographed rooms and buildings.
+SYNTH_FAMILIES = ("clutter", "object", "facade")
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """Procedural scenes with exact depth, written as COLMAP projects (``aacvp synth``).
@@ -239,8 +247,7 @@ class SynthConfig:
     scenes: how many (``OUT/scene_0000``, ...); views: views per scene; size: ``(W, H)``;
     seed: the first scene's (+1 each); supersample: colour rays per pixel side (1-4,
     anti-aliasing); image_format: ``png`` or ``jpg`` (quality 95); depth_format: ``pfm``
-    (float32) or ``png16`` (16-bit PNG + scale); family: ``clutter`` (a room full of objects,
-    wide lenses) or ``object`` (one object on black, long lenses on a ring); jobs: worker
+    (float32) or ``png16`` (16-bit PNG + scale); family: one of ``SYNTH_FAMILIES``; jobs: worker
     processes (not part of the scenes).
     """
 

@@ -28,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(REPO))
 
-from aacvp_cli.data.synth_projects import FAMILIES as SYNTH_FAMILIES  # noqa: E402
+from aacvp_cli.config import SYNTH_FAMILIES  # noqa: E402
 from aacvp_cli.evaluation.confidence import sparsification  # noqa: E402
 from benchmarks.bench_confidence import pooled  # noqa: E402
 from benchmarks.error_breakdown import collect  # noqa: E402

@@ -22,8 +22,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from aacvp_cli.config import SYNTH_FAMILIES  # noqa: E402
 from aacvp_cli.data.datasets import reference_depth_range, scene_arrays  # noqa: E402
-from aacvp_cli.data.synthetic import FAMILIES, generate_scene  # noqa: E402
+from aacvp_cli.data.synthetic import generate_scene  # noqa: E402
 from aacvp_cli.network.hypotheses import coarse_plane_motion, coarse_planes  # noqa: E402
 
 SIZE = (160, 128)
@@ -52,7 +53,8 @@ def scene_rows(seed: int, family: str) -> list[tuple[float, float]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--families", nargs="*", default=list(FAMILIES), choices=FAMILIES)
+    parser.add_argument("--families", nargs="*", default=list(SYNTH_FAMILIES),
+                        choices=SYNTH_FAMILIES)
     parser.add_argument("--seeds", type=int, default=30)
     args = parser.parse_args()
     print("| family | references | range max/min: p10 / median / p90 | "

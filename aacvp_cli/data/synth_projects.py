@@ -13,14 +13,13 @@ from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
-from aacvp_cli.config import SynthConfig
+from aacvp_cli.config import SYNTH_FAMILIES, SynthConfig
 from aacvp_cli.errors import InputError
 
 log = logging.getLogger(__name__)
 
 IMAGE_FORMATS = ("png", "jpg")
 DEPTH_FORMATS = ("pfm", "png16")
-FAMILIES = ("clutter", "object", "facade")  # data.synthetic.FAMILIES, without importing open3d
 
 
 @dataclass
@@ -49,8 +48,9 @@ def check_config(config: SynthConfig) -> None:
         raise InputError(f"--image-format must be png or jpg (got '{config.image_format}').")
     if config.depth_format not in DEPTH_FORMATS:
         raise InputError(f"--depth-format must be pfm or png16 (got '{config.depth_format}').")
-    if config.family not in FAMILIES:
-        raise InputError(f"--family must be one of {', '.join(FAMILIES)} (got '{config.family}').")
+    if config.family not in SYNTH_FAMILIES:
+        raise InputError(f"--family must be one of {', '.join(SYNTH_FAMILIES)} "
+                         f"(got '{config.family}').")
 
 
 def _prepare(out: Path) -> Path:

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from aacvp_cli.config import SYNTH_FAMILIES
 from aacvp_cli.data.cameras import OBJECT_FOV_RANGE, random_intrinsics, random_rig, ring_rig
 from aacvp_cli.data.gt_depth import write_gt_depths
 from aacvp_cli.data.layout import REACH, build_object_world, build_world
@@ -27,11 +28,6 @@ from aacvp_cli.io.colmap_writer import write_sparse_model
 #: Camera-to-target distance in metres is drawn log-uniformly from this range.
 METRES_PER_UNIT = (0.8, 12.0)
 GENERATOR_VERSION = 1
-#: ``clutter``: a room or backdrop full of objects, wide-angle cameras; ``object``: one
-#: compound object on a black background (or a floor), long lenses on a ring around it;
-#: ``facade``: the clutter family with nothing near the lens and no far backdrop, so that
-#: its depth ranges (about 2-8x) are those of photographed rooms and buildings.
-FAMILIES = ("clutter", "object", "facade")
 #: ``facade``: nothing closer to a camera than a share of the camera-to-target distance drawn
 #: log-uniformly from this range (the clutter family: 0.15, ``layout.NEAR``).
 FACADE_NEAR = (0.3, 0.65)
@@ -66,14 +62,15 @@ def generate_scene(
     """A random scene, identical for the same arguments. ``size`` is ``(width, height)``.
 
     Geometry, cameras (fov, poses) and scale depend only on ``seed``, ``num_views`` and
-    ``family`` (see ``FAMILIES``), so the same seed gives the same scene at any image size.
+    ``family`` (see ``config.SYNTH_FAMILIES``), so the same seed gives the same scene at any
+    image size.
     Convention: COLMAP pixel centres; depth is z-depth sampled at the pixel centres.
     """
     size = (int(size[0]), int(size[1]))
     if min(size) < 8 or num_views < 2 or supersample < 1:
         raise ValueError("need width, height >= 8, num_views >= 2 and supersample >= 1")
-    if family not in FAMILIES:
-        raise ValueError(f"family must be one of {', '.join(FAMILIES)}, not {family!r}")
+    if family not in SYNTH_FAMILIES:
+        raise ValueError(f"family must be one of {', '.join(SYNTH_FAMILIES)}, not {family!r}")
     streams = np.random.SeedSequence(seed).spawn(3)
     geometry, sensor, sparse = (np.random.default_rng(stream) for stream in streams)
     if family == "object":
