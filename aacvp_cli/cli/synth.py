@@ -14,7 +14,7 @@ import typer
 
 from aacvp_cli.cli.console import image_progress
 from aacvp_cli.cli.errors import handle_errors
-from aacvp_cli.config import SynthConfig
+from aacvp_cli.config import SYNTH_FAMILIES, SynthConfig
 from aacvp_cli.errors import InputError
 
 #: The defaults of every synth option (the CLI never restates them).
@@ -60,9 +60,8 @@ def register(app: typer.Typer) -> None:
             typer.Option("--depth-format", help="pfm (float32) or png16 (16-bit PNG + scale)."),
         ] = SYNTH.depth_format,
         family: Annotated[
-            str, typer.Option("--family", help="clutter (a room full of objects, wide lenses), "
-                              "object (one object on black, long lenses on a ring) or facade "
-                              "(rooms and buildings with nothing near the lens).")
+            str, typer.Option("--family", help="; ".join(
+                f"{name}: {what}" for name, what in SYNTH_FAMILIES.items()) + ".")
         ] = SYNTH.family,
     ) -> None:
         """Generate synthetic scenes with exact depth: images/, sparse/0/, gt_depth/ each.
