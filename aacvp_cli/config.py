@@ -236,13 +236,13 @@ class MeshConfig:
 #: backdrop full of objects, wide-angle cameras; ``object``, one compound object on a black
 #: background (or a floor), long lenses on a ring around it; ``facade``, the clutter family with
 #: nothing near the lens and no far backdrop, so that its depth ranges (about 2-8x) are those of
-#: photographed rooms and buildings.
+#: photographed rooms and buildings. Each name maps to the one line ``aacvp synth --family``
+#: prints for it.
 SYNTH_FAMILIES = {
     "clutter": "a room full of objects, wide lenses",
     "object": "one object on black, long lenses on a ring",
     "facade": "rooms and buildings with nothing near the lens",
 }
-"""The procedural scene families (``aacvp synth --family``), each with what its scenes show."""
 
 
 @dataclass(frozen=True)
