@@ -1,6 +1,7 @@
 """The model card's quality numbers for one or more checkpoints, through the real CLI.
 
-For each checkpoint: held-out synthetic scenes (``aacvp synth`` seeds from 2,000,000, 640x480,
+For each checkpoint: held-out synthetic scenes (``aacvp synth`` seeds from ``--synth-seed``,
+2,000,000 unless told: the test scenes; the choosing command uses 2,100,000, 640x480,
 ``reconstruct --no-fuse`` then ``eval depth``: AbsRel and share within 1 %, and the
 confidence's sparsification gain; AbsRel and within 1 % again on the pixels that at least two
 of the sources see, the ones a plane sweep can match: ``error_breakdown.py``), and the
@@ -9,7 +10,8 @@ label-free sparse check (``eval sparse``, 4 digits) of the chosen projects, ever
 Extra ``reconstruct`` options (``--levels 3`` say) go after ``--``. Prints a Markdown table.
 
     python benchmarks/eval_weights.py W1.pt [W2.pt ...] --projects temple_ring dino_sparse_ring \
-        [--data ../shared/data] [--synth-scenes 4] [--synth-family clutter|object|facade] \
+        [--data ../shared/data] [--synth-scenes 4] [--synth-seed 2000000] \
+        [--synth-family clutter|object|facade] \
         [--refs-per-project fox_opencv=10] [-- ...]
 """
 
@@ -65,6 +67,9 @@ def main() -> None:
                              "mixed_lighting.py's copies)")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--synth-scenes", type=int, default=4)
+    parser.add_argument("--synth-seed", type=int, default=2_000_000,
+                        help="seed of the first held-out scene: 2,000,000 are the test scenes, "
+                             "choose checkpoints on another range (2,100,000)")
     parser.add_argument("--synth-family", default="clutter", choices=SYNTH_FAMILIES,
                         help="which family of held-out synthetic scenes (aacvp synth --family)")
     parser.add_argument("--refs-per-project", nargs="*", default=[],
@@ -74,10 +79,12 @@ def main() -> None:
     limits = dict(item.split("=") for item in args.refs_per_project)
     family = args.synth_family
     synth = args.work / ("synth" if family == "clutter" else f"synth_{family}")
+    if args.synth_seed != 2_000_000:
+        synth = synth.with_name(f"{synth.name}_seed{args.synth_seed}")
     last = synth / f"scene_{args.synth_scenes - 1:04d}" / "synth.json"
     if args.synth_scenes and not last.exists():
         cli("synth", synth, "--scenes", args.synth_scenes, "--views", 8, "--size", "640x480",
-            "--seed", 2_000_000, "--family", family)
+            "--seed", args.synth_seed, "--family", family)
     scenes = sorted(p for p in synth.glob("scene_*") if p.is_dir())[: args.synth_scenes]
     label = "synthetic" if family == "clutter" else f"synthetic {family}"
     header = ["weights", f"{label} AbsRel", f"{label} within 1 %",
