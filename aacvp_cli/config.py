@@ -6,6 +6,15 @@ from dataclasses import asdict, dataclass, replace
 
 from aacvp_cli.errors import InputError
 
+#: The feature extractor's channels, input to output, of its 8 conv 3x3 layers (the attention
+#: layer keeps the last): the paper's, and a light one with the same depth and receptive field
+#: and 33 instead of 119 thousand multiply-adds per pixel in its convolutions, its weights
+#: distilled from a paper-layout file (``training/distill.py``).
+FEATURE_LAYOUTS = {
+    "paper": (3, 64, 64, 64, 32, 32, 32, 16, 16),
+    "light": (3, 32, 32, 32, 16, 16, 16, 16, 16),
+}
+
 
 @dataclass(frozen=True)
 class NetworkConfig:
@@ -18,8 +27,11 @@ class NetworkConfig:
     keeps one set of BatchNorm statistics for the coarse plane sweep and one for the residual
     levels (their volumes differ: 48 planes over the range against 8 planes of one pixel);
     source_weights: the cost volume weights each source per pixel by a small learned network
-    (``network/source_weights.py``) instead of the paper's plain mean.
-    Checkpoints written before these two fields existed read as :data:`LEGACY_NETWORK`.
+    (``network/source_weights.py``) instead of the paper's plain mean. feature_layout: the
+    feature extractor's channels, a key of :data:`FEATURE_LAYOUTS` (``paper``, or ``light``
+    with 3.6 times fewer multiply-adds per pixel); files without the field are ``paper``.
+    Checkpoints written before coarse_spacing and level_norms existed read as
+    :data:`LEGACY_NETWORK`.
     """
 
     groups: int = 4
@@ -29,8 +41,12 @@ class NetworkConfig:
     coarse_spacing: str = "inverse"
     level_norms: bool = True
     source_weights: bool = False
+    feature_layout: str = "paper"
 
     def __post_init__(self):
+        if self.feature_layout not in FEATURE_LAYOUTS:
+            raise ValueError(f"feature_layout must be one of {', '.join(FEATURE_LAYOUTS)}, "
+                             f"not {self.feature_layout!r}")
         if self.coarse_spacing not in ("inverse", "depth"):
             raise ValueError(f"coarse_spacing must be 'inverse' or 'depth', "
                              f"not {self.coarse_spacing!r}")

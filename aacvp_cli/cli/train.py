@@ -138,6 +138,10 @@ def train_command(
         "--source-weights/--mean-sources", help="Weight each source per pixel in the cost "
         "volume by a small learned network (starts as the plain mean when --init has none).")
     ] = TRAIN.network.source_weights,
+    features: Annotated[str, typer.Option(
+        "--features", help="Feature extractor channels: paper, or light (3.6x fewer "
+        "multiply-adds; start it from a file of python -m aacvp_cli.training.distill).")
+    ] = TRAIN.network.feature_layout,
     layout: Annotated[str, typer.Option(
         "--layout", help="Memory layout (the same results): auto, ncdhw, volumes (NDHWC cost "
         "volumes) or all (NHWC features too); auto is volumes in float32 on the CPU, where it "
@@ -167,7 +171,7 @@ def train_command(
         coarse_planes=coarse_planes, plane_motion=plane_motion,
         real_share=real_share if project and gt_depth is None else 0.0,
         photometric=photometric,
-        network=_network(coarse_spacing, level_norms, source_weights),
+        network=_network(coarse_spacing, level_norms, source_weights, features),
     )
     data = RealData(tuple(project or ()), tuple(pseudo_labels or ()), gt_depth, gt_scale,
                     mvsnet)
@@ -195,12 +199,15 @@ def _bar(iterations: int) -> Iterator:
         yield on_step
 
 
-def _network(coarse_spacing: str, level_norms: bool, source_weights: bool):
-    from aacvp_cli.config import NetworkConfig
+def _network(coarse_spacing: str, level_norms: bool, source_weights: bool, features: str):
+    from aacvp_cli.config import FEATURE_LAYOUTS, NetworkConfig
 
+    if features not in FEATURE_LAYOUTS:
+        raise InputError(f"--features must be one of {', '.join(FEATURE_LAYOUTS)}, not "
+                         f"{features!r}.")
     try:
         return NetworkConfig(coarse_spacing=coarse_spacing, level_norms=level_norms,
-                             source_weights=source_weights)
+                             source_weights=source_weights, feature_layout=features)
     except ValueError as exc:
         raise InputError(f"--coarse-spacing: {exc}.") from None
 

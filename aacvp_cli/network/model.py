@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from aacvp_cli.config import DepthConfig, NetworkConfig
+from aacvp_cli.config import FEATURE_LAYOUTS, DepthConfig, NetworkConfig
 from aacvp_cli.network.cost_volume import build_cost_volume
 from aacvp_cli.network.features import FeatureExtractor, extract_features
 from aacvp_cli.network.hypotheses import (
@@ -100,7 +100,8 @@ class AACVPMVSNet(nn.Module):
         super().__init__()
         self.config = config or NetworkConfig()
         channels = self.config.groups if self.config.cost_mode == "gwc" else 16
-        self.features = FeatureExtractor(self.config.heads, self.config.attention_kernel)
+        self.features = FeatureExtractor(self.config.heads, self.config.attention_kernel,
+                                         FEATURE_LAYOUTS[self.config.feature_layout])
         self.regularizer = CostRegularizer(channels)
         if self.config.level_norms:  # the same convolutions, BatchNorm of its own
             self.residual_regularizer = tied_copy(self.regularizer)

@@ -25,7 +25,8 @@ def test_recipe_options_reach_the_training_config(tmp_path, monkeypatch):
                  "--coarse-ce", "0.5", "--min-visible", "2", "--far-planes", "2",
                  "--min-visible-from", "0.9", "--device", "cpu", "--source-weights",
                  "--pose-noise", "1.5", "--grad-clip", "40",
-                 "--coarse-planes", "96", "--relight", "0.3", "--facade-scenes", "40")
+                 "--coarse-planes", "96", "--relight", "0.3", "--facade-scenes", "40",
+                 "--features", "light")
     assert result.exit_code == 0, result.output
     cfg = seen["cfg"]
     assert cfg.coarse_ce == 0.5 and cfg.min_visible == 2 and cfg.far_planes == 2.0
@@ -33,6 +34,7 @@ def test_recipe_options_reach_the_training_config(tmp_path, monkeypatch):
     assert cfg.network.source_weights and cfg.grad_clip == 40.0
     assert cfg.coarse_planes == 96
     assert cfg.relight == 0.3 and cfg.facade_scenes == 40
+    assert cfg.network.feature_layout == "light"
 
 
 @pytest.mark.parametrize("validated", [True, False])
@@ -94,7 +96,7 @@ def test_pseudo_labels_without_their_projects_are_one_sentence(tmp_path):
 @pytest.mark.parametrize("args", [["--far-planes", "49"], ["--far-planes", "-1"],
                                   ["--min-visible-from", "1"], ["--min-visible-from", "-0.5"],
                                   ["--grad-clip", "0"], ["--coarse-planes", "1"],
-                                  ["--plane-motion", "-1"]])
+                                  ["--plane-motion", "-1"], ["--features", "tiny"]])
 def test_recipe_values_out_of_range_are_one_sentence(tmp_path, args):
     result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
                  "--device", "cpu", *args)
