@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 from machine import cpu_flags, cpu_name
 
-from aacvp_cli.config import NetworkConfig
+from aacvp_cli.config import FEATURE_LAYOUTS, NetworkConfig
 from aacvp_cli.network.fast_inference import prepare_for_inference
 from aacvp_cli.network.model import AACVPMVSNet
 from aacvp_cli.network.pyramid import normalize_images
@@ -84,11 +84,12 @@ def best_of(fn, repeats: int) -> tuple[float, float]:
     return best
 
 
-def case_view(size: str, precision: str) -> dict:
+def case_view(size: str, precision: str, features: str = "paper") -> dict:
     """Cold and warm seconds of one view (1 reference + 4 sources), with the time split.
 
     Cold: the whole forward, features of all 5 images inside; warm: the same with the
     features already computed (as in a project run, where each image's features are cached).
+    ``features``: the extractor's layout (``config.FEATURE_LAYOUTS``).
     Split of the cold run: features, warping + correlation (the cost volumes), 3D U-Net,
     hypotheses + upsampling, the rest (softmax, depth regression, confidence, glue).
     """
@@ -96,7 +97,8 @@ def case_view(size: str, precision: str) -> dict:
 
     h, w, levels = SIZES[size]
     torch.manual_seed(0)
-    model = prepare_for_inference(AACVPMVSNet().eval(), "cpu", precision)
+    config = NetworkConfig(feature_layout=features)
+    model = prepare_for_inference(AACVPMVSNet(config).eval(), "cpu", precision)
     args = scene(h, w)
     split: dict[str, float] = {}
 
@@ -110,7 +112,7 @@ def case_view(size: str, precision: str) -> dict:
 
     model.pyramid_features = timed("features", model.pyramid_features)
     model_module.build_cost_volume = timed("cost volume", model_module.build_cost_volume)
-    for name in ("coarse_planes", "upsample_depth", "epipolar_depth_step", "residual_planes"):
+    for name in ("sweep_planes", "upsample_depth", "epipolar_depth_step", "residual_planes"):
         setattr(model_module, name, timed("hypotheses", getattr(model_module, name)))
     for regularizer in (model.regularizer, getattr(model, "residual_regularizer", None)):
         if regularizer is not None:
@@ -132,7 +134,7 @@ def case_view(size: str, precision: str) -> dict:
         warm = min(best_of(lambda: model(*args, levels=levels), repeats)[0], cold)
     best_split["rest"] = cold - sum(best_split.values())
     return {"cold": cold, "warm": warm, "split": best_split, "base_mb": base,
-            "peak_mb": rss_mb(), "gflop": forward_gflop(h, w, levels),
+            "peak_mb": rss_mb(), "gflop": forward_gflop(h, w, levels, config),
             "kernels": os.environ.get("AACVP_CPU_KERNELS", "1") != "0"}
 
 
@@ -251,21 +253,27 @@ def dispatch(name: str) -> dict:
 PARTS = ("features", "cost volume", "3D U-Net", "hypotheses", "rest")
 
 
-def view_table(threads: int) -> list[str]:
-    """The per-view table: each size and precision, with the CPU kernels and without."""
+def view_table(threads: int, layouts: tuple[str, ...] = ("paper",)) -> list[str]:
+    """The per-view table: each size and precision, with the CPU kernels and without, and
+    each feature extractor layout of ``layouts`` (with the kernels)."""
     lines = ["## Per view, 1 reference + 4 sources (random weights)", "",
              "Cold: features of all 5 images in the timed region; warm: features cached. "
              "Split of the cold run in seconds: features / warping + correlation / 3D U-Net / "
              "hypotheses + upsampling / the rest. GFLOP/s of the cold run (convolutions and "
              "matrix products only). `kernels`: the CPU kernels of `network/cpu_kernels.py`; "
-             "`tensor code`: `AACVP_CPU_KERNELS=0`.", "",
+             "`tensor code`: `AACVP_CPU_KERNELS=0`; `light`: the light feature extractor "
+             "(`--features light`).", "",
              "| size | precision | code | cold s | warm s | GFLOP | GFLOP/s | split (s) | "
              "peak RSS MB |", "|---|---|---|---|---|---|---|---|---|"]
+    runs = [("paper", "1"), ("paper", "0")] if "paper" in layouts else []
+    runs += [(layout, "1") for layout in layouts if layout != "paper"]
     for size in SIZES:
         for precision in ("fp32", "bf16"):
-            for kernels in ("1", "0"):
-                r = run_case(f"view:{size}:{precision}", threads, {"AACVP_CPU_KERNELS": kernels})
+            for layout, kernels in runs:
+                r = run_case(f"view:{size}:{precision}:{layout}", threads,
+                             {"AACVP_CPU_KERNELS": kernels})
                 code = "kernels" if r["kernels"] else "tensor code"
+                code += f", {layout}" if layout != "paper" else ""
                 split = " / ".join(f"{r['split'].get(p, 0.0):.2f}" for p in PARTS)
                 lines.append(f"| {size} | {precision} | {code} | {r['cold']:.2f} | "
                              f"{r['warm']:.2f} | {r['gflop']:.0f} | "
@@ -274,7 +282,7 @@ def view_table(threads: int) -> list[str]:
     return lines
 
 
-def report(threads: int, full: bool = False) -> str:
+def report(threads: int, full: bool = False, layouts: tuple[str, ...] = ("paper",)) -> str:
     cpu = cpu_name(fallback="unknown CPU")
     lines = [f"# Network benchmark ({date.today()})", "",
              f"Machine: {platform.machine()}, {cpu} ({cpu_flags()}), {threads} threads, "
@@ -286,7 +294,7 @@ def report(threads: int, full: bool = False) -> str:
     cal = run_case("calibration", threads)
     lines += ["Load check, Conv3d 16 -> 16 on 8x240x320 (issue 3, idle machine: 113 / 219 / 425 "
               "GFLOP/s): " + ", ".join(f"{k} {v:.0f}" for k, v in cal.items()) + " GFLOP/s.", ""]
-    lines += view_table(threads)
+    lines += view_table(threads, layouts)
     if not full:
         return "\n".join(lines) + "\n"
     lines += ["", "## Components at 640x480: wall s / CPU s (best of 2)", "",
@@ -324,6 +332,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="also write the markdown report here")
     parser.add_argument("--full", action="store_true",
                         help="also the component, feature-chunk and training-step sections")
+    parser.add_argument("--features", nargs="+", default=["paper"], choices=FEATURE_LAYOUTS,
+                        help="feature extractor layouts to time (paper: also without the "
+                             "CPU kernels)")
     parser.add_argument("--compare", metavar="REV",
                         help="also time the depth stage against commit REV (bench_compare.py)")
     args = parser.parse_args()
@@ -331,7 +342,7 @@ def main() -> None:
     if args.case:
         print(json.dumps(dispatch(args.case)))
         return
-    text = report(args.threads, args.full)
+    text = report(args.threads, args.full, tuple(args.features))
     if args.compare:
         text += "\n## Against " + args.compare + " (bench_compare.py)\n"
         for precision in ("fp32", "bf16"):
