@@ -47,7 +47,8 @@ class DistillConfig:
     """iterations: steps in all (a resumed run counts on); minutes: stop earlier after this
     long (None: no limit); batch_size: crops per step, each from a random view of a random
     scene; crop: (width, height), multiples of ``2**levels``; levels: pyramid levels below
-    full resolution (features at levels + 1 scales); precision: ``auto`` / ``bf16`` /
+    full resolution (features at levels + 1 scales); lr: Adam's, halved at 60 % and 85 % of
+    the iterations (as ``aacvp train`` does); precision: ``auto`` / ``bf16`` /
     ``fp32`` for both networks' forward passes; checkpoint_minutes: how often OUT is written;
     val_scenes: held-out ``val/`` scenes scored at every checkpoint."""
 
@@ -126,6 +127,12 @@ def crop_images(files: list[Path], count: int, crop: tuple[int, int],
     return torch.stack(out).permute(0, 3, 1, 2).float().div_(255.0)
 
 
+def learning_rate(cfg: DistillConfig, iteration: int) -> float:
+    """``cfg.lr``, halved from 60 % and again from 85 % of ``cfg.iterations``."""
+    done = iteration / max(cfg.iterations, 1)
+    return cfg.lr * (0.5 if done >= 0.6 else 1.0) * (0.5 if done >= 0.85 else 1.0)
+
+
 def feature_loss(student: AACVPMVSNet, targets: list[torch.Tensor], images: torch.Tensor,
                  levels: int) -> torch.Tensor:
     """Mean over the levels of mean |student - teacher| / mean |teacher| (a scalar)."""
@@ -198,6 +205,8 @@ def distill_features(teacher_path: Path, cache: Path, out: Path, cfg: DistillCon
         if cfg.minutes is not None and time.monotonic() - start > 60 * cfg.minutes:
             break
         tick = time.monotonic()
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(cfg, record["iterations"])
         images = crop_images(train_files, cfg.batch_size, cfg.crop, rng)
         targets = teacher_features(teacher, images, cfg.levels)
         loss = feature_loss(student, targets, images, cfg.levels)
