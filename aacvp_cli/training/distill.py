@@ -36,7 +36,7 @@ from aacvp_cli.network.checkpoint import (
     read_checkpoint,
     save_checkpoint,
 )
-from aacvp_cli.network.fast_inference import resolve_precision
+from aacvp_cli.network.fast_inference import PRECISIONS, resolve_precision
 from aacvp_cli.network.model import AACVPMVSNet
 
 STUDENT_LAYOUT = "light"
@@ -144,7 +144,7 @@ def feature_loss(student: AACVPMVSNet, targets: list[torch.Tensor], images: torc
 
 def teacher_features(teacher: AACVPMVSNet, images: torch.Tensor, levels: int):
     with torch.no_grad():
-        return [f.detach() for f in teacher.pyramid_features(images, levels)]
+        return teacher.pyramid_features(images, levels)
 
 
 def validate(teacher: AACVPMVSNet, student: AACVPMVSNet, images: torch.Tensor | None,
@@ -225,7 +225,7 @@ def distill_features(teacher_path: Path, cache: Path, out: Path, cfg: DistillCon
             last_save = time.monotonic()
         if on_step is not None:
             on_step(info)
-    if not record["val"] or record["val"][-1][0] != record["iterations"]:
+    if record["val"][-1][0] != record["iterations"]:  # stopped by --minutes
         record["val"].append([record["iterations"],
                               validate(teacher, student, val_images, cfg.levels)])
     save()
@@ -252,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--levels", type=int, default=DistillConfig.levels)
     parser.add_argument("--lr", type=float, default=DistillConfig.lr)
     parser.add_argument("--precision", default=DistillConfig.precision,
-                        choices=("auto", "bf16", "fp32"))
+                        choices=PRECISIONS)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--seed", type=int, default=DistillConfig.seed)
     parser.add_argument("--resume", action="store_true")
