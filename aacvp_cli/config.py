@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import asdict, dataclass, replace
 
 from aacvp_cli.errors import InputError
@@ -85,6 +86,22 @@ def check_plane_motion(value: float) -> float:
         raise InputError(f"--plane-motion takes coarse-level pixels between 0 and "
                          f"{MAX_PLANE_MOTION:g}, not {value}.")
     return float(value)
+
+
+#: The sides a WIDTHxHEIGHT option takes, in pixels.
+MIN_SIDE, MAX_SIDE = 16, 8192
+
+
+def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
+    """``"640x480"`` -> ``(640, 480)``; anything else (or a side outside ``MIN_SIDE`` to
+    ``MAX_SIDE``) an ``InputError`` naming ``option``."""
+    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if match is None or not all(MIN_SIDE <= int(v) <= MAX_SIDE for v in match.groups()):
+        raise InputError(
+            f"{option} must be WIDTHxHEIGHT with sides from {MIN_SIDE} to {MAX_SIDE} pixels, "
+            f"e.g. 640x480 (got '{text}')."
+        )
+    return int(match.group(1)), int(match.group(2))
 
 
 @dataclass(frozen=True)

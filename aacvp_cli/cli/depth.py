@@ -121,6 +121,17 @@ def build_config(preset: str, levels: str, tile: str, *, max_memory: float | Non
                                tile=_auto_or_int(tile, "--tile"), **given)
 
 
+#: The parameters that ``depth`` and ``reconstruct`` share and ``build_config`` translates.
+CONFIG_OPTIONS = ("preset", "levels", "tile", "num_src", "max_size", "max_memory", "precision",
+                  "device", "threads", "depth_range", "planes", "refine", "pixel_interval",
+                  "coarse_window", "far_planes", "plane_motion", "photometric")
+
+
+def config_of(arguments: dict):
+    """``build_config`` of a command's arguments (its ``locals()``), by ``CONFIG_OPTIONS``."""
+    return build_config(**{name: arguments[name] for name in CONFIG_OPTIONS})
+
+
 def split_refs(values: list[str] | None) -> list[str] | None:
     """``--ref a,b --ref c`` -> ``[a, b, c]`` (None when not given)."""
     if not values:
@@ -174,13 +185,7 @@ def depth_command(
                          "reconstruct` for every image).")
     from aacvp_cli.pipeline import depth
 
-    config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
-                          max_memory=max_memory, precision=precision, device=device,
-                          threads=threads, depth_range=depth_range, planes=planes,
-                          refine=refine, pixel_interval=pixel_interval,
-                          coarse_window=coarse_window, far_planes=far_planes,
-                          plane_motion=plane_motion,
-                          photometric=photometric)
+    config = config_of(locals())
     result = depth(project, images, out, refs, config, weights, overwrite,
                    progress=StageBars(echo_failures=len(refs) > 1, transient=True), model=model,
                    refine_poses=refine_poses)
@@ -236,13 +241,7 @@ def reconstruct_command(
     """
     from aacvp_cli.pipeline import reconstruct
 
-    config = build_config(preset, levels, tile, num_src=num_src, max_size=max_size,
-                          max_memory=max_memory, precision=precision, device=device,
-                          threads=threads, depth_range=depth_range, planes=planes,
-                          refine=refine, pixel_interval=pixel_interval,
-                          coarse_window=coarse_window, far_planes=far_planes,
-                          plane_motion=plane_motion,
-                          photometric=photometric)
+    config = config_of(locals())
     cluster = ray_options(ray, ray_address, workers, cpus_per_worker, gpus_per_worker)
     result = reconstruct(project, out, images, split_refs(refs), config, weights, overwrite,
                          fuse_cloud=not no_fuse, cluster=cluster,

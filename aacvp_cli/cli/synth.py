@@ -5,7 +5,6 @@ Importing this module stays cheap: the generator (open3d) is imported when the c
 
 from __future__ import annotations
 
-import re
 from functools import partial
 from pathlib import Path
 from typing import Annotated
@@ -14,23 +13,10 @@ import typer
 
 from aacvp_cli.cli.console import image_progress
 from aacvp_cli.cli.errors import handle_errors
-from aacvp_cli.config import SYNTH_FAMILIES, SynthConfig
-from aacvp_cli.errors import InputError
+from aacvp_cli.config import SYNTH_FAMILIES, SynthConfig, parse_size
 
 #: The defaults of every synth option (the CLI never restates them).
 SYNTH = SynthConfig()
-MIN_SIDE, MAX_SIDE = 16, 8192
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """``"640x480"`` -> ``(640, 480)``; anything else raises InputError."""
-    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if match is None or not all(MIN_SIDE <= int(v) <= MAX_SIDE for v in match.groups()):
-        raise InputError(
-            f"--size must be WIDTHxHEIGHT with sides from {MIN_SIDE} to {MAX_SIDE} pixels, "
-            f"e.g. 640x480 (got '{text}')."
-        )
-    return int(match.group(1)), int(match.group(2))
 
 
 def register(app: typer.Typer) -> None:

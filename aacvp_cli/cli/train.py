@@ -12,21 +12,12 @@ import typer
 from aacvp_cli.cli.console import console, make_progress
 from aacvp_cli.cli.errors import handle_errors
 from aacvp_cli.cli.options import DeviceOpt, PhotometricOpt, ThreadsOpt
+from aacvp_cli.config import parse_size
 from aacvp_cli.errors import InputError
 from aacvp_cli.training.config import TrainConfig
 
 #: The defaults of the training options (the CLI never restates them).
 TRAIN = TrainConfig(out_dir=Path("runs/train"), cache_dir=Path("cache/synthetic"))
-
-
-def _parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(f"--size must look like 160x128, not {text!r}.") from None
-    if w < 16 or h < 16:
-        raise InputError(f"--size {text} is too small; use at least 16x16.")
-    return w, h
 
 
 @handle_errors
@@ -159,7 +150,7 @@ def train_command(
         raise InputError(f"--precision must be auto, bf16 or fp32, not {precision!r}.")
     cfg = TrainConfig(
         out_dir=out, cache_dir=cache, iterations=iterations, batch_size=batch_size, lr=lr,
-        levels=levels, num_views=views, size=_parse_size(size), precision=precision,
+        levels=levels, num_views=views, size=parse_size(size), precision=precision,
         checkpoint_minutes=checkpoint_minutes, val_every=val_every, val_scenes=val_scenes,
         seed=seed, device=device, train_scenes=scenes, object_scenes=object_scenes,
         facade_scenes=facade_scenes,

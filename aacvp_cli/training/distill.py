@@ -10,11 +10,14 @@ feature of that level, so every level weighs the same and 1.0 means "no better t
 features". Held-out score: the same loss on centre crops of the first views of the cache's
 ``val/`` scenes (never trained on). The file it writes is a checkpoint like any other
 (``--weights``, ``aacvp train --features light --init``, which then fine-tunes it end to end),
-with a ``distill`` record; ``--resume`` goes on from it (optimizer included).
+with a ``distill`` record; ``--resume`` goes on from it (optimizer included). OUT holds the
+last state (what ``--resume`` needs); ``OUT_best.pt`` beside it the state with the lowest
+held-out score so far (``best_path``), the one to fine-tune or ship: at a learning rate that
+bounces, the last state can be far from the best.
 
 Usage: ``python -m aacvp_cli.training.distill OUT --teacher W --cache DIR [--iterations N]
 [--minutes M] [--batch-size 4] [--crop 256x192] [--levels 2] [--lr 1e-3] [--precision auto]
-[--threads 2] [--seed 0] [--resume]``.
+[--val-every 100] [--threads 2] [--seed 0] [--resume]``.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from aacvp_cli.config import parse_size
 from aacvp_cli.errors import InputError
 from aacvp_cli.network.checkpoint import (
     file_sha256,
@@ -50,7 +54,8 @@ class DistillConfig:
     full resolution (features at levels + 1 scales); lr: Adam's, halved at 60 % and 85 % of
     the iterations (as ``aacvp train`` does); precision: ``auto`` / ``bf16`` /
     ``fp32`` for both networks' forward passes; checkpoint_minutes: how often OUT is written;
-    val_scenes: held-out ``val/`` scenes scored at every checkpoint."""
+    val_scenes: held-out ``val/`` scenes; val_every: steps between their scores (and at every
+    checkpoint and the end)."""
 
     iterations: int = 2000
     minutes: float | None = None
@@ -62,6 +67,13 @@ class DistillConfig:
     seed: int = 0
     checkpoint_minutes: float = 5.0
     val_scenes: int = 8
+    val_every: int = 100
+
+
+def best_path(out: Path) -> Path:
+    """Where the best held-out state of the run writing ``out`` goes: ``OUT_best.pt``."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}_best{out.suffix}")
 
 
 def student_from(teacher: AACVPMVSNet) -> AACVPMVSNet:
@@ -147,13 +159,12 @@ def teacher_features(teacher: AACVPMVSNet, images: torch.Tensor, levels: int):
         return teacher.pyramid_features(images, levels)
 
 
-def validate(teacher: AACVPMVSNet, student: AACVPMVSNet, images: torch.Tensor | None,
-             levels: int) -> float | None:
-    """The feature loss on the held-out crops (None without any)."""
-    if images is None:
+def validate(student: AACVPMVSNet, held_out: tuple | None, levels: int) -> float | None:
+    """The feature loss on the held-out ``(images, teacher features)`` (None without any)."""
+    if held_out is None:
         return None
+    images, targets = held_out
     with torch.no_grad():
-        targets = teacher_features(teacher, images, levels)
         return float(feature_loss(student, targets, images, levels))
 
 
@@ -162,7 +173,9 @@ def distill_features(teacher_path: Path, cache: Path, out: Path, cfg: DistillCon
     """Train the light extractor (see the module docstring) and write it to ``out``.
 
     ``on_step(info)`` is called after each step with ``iteration``, ``loss``, ``seconds`` and,
-    at checkpoints, ``val``. Returns the ``distill`` record written with the file.
+    at held-out scores, ``val``. Returns the ``distill`` record written with the file; its
+    ``best`` is ``[iteration, score]`` of the state in ``best_path(out)`` (None without
+    held-out scenes, and then no such file).
     """
     width, height = cfg.crop
     if width % 2 ** cfg.levels or height % 2 ** cfg.levels:
@@ -180,7 +193,8 @@ def distill_features(teacher_path: Path, cache: Path, out: Path, cfg: DistillCon
         p.requires_grad_(True)
     optimizer = torch.optim.Adam(params, lr=cfg.lr)
     record = {"teacher": str(teacher_path), "teacher_sha256": file_sha256(teacher_path),
-              "iterations": 0, "losses": [], "val": [], "config": dataclasses.asdict(cfg)}
+              "iterations": 0, "losses": [], "val": [], "best": None,
+              "config": dataclasses.asdict(cfg)}
     if resume and Path(out).exists():
         payload = read_checkpoint(out)
         if "distill" not in payload:
@@ -188,18 +202,29 @@ def distill_features(teacher_path: Path, cache: Path, out: Path, cfg: DistillCon
                              "cannot --resume it.")
         student.load_state_dict(model_from_payload(payload, out).state_dict())
         optimizer.load_state_dict(payload["distill_optimizer"])
-        record = {**payload["distill"], "config": dataclasses.asdict(cfg)}
-    val_images = (crop_images(val_files, min(cfg.val_scenes, len(val_files)), cfg.crop, None)
-                  if val_files and cfg.val_scenes else None)
-    if not record["val"]:
-        record["val"].append([record["iterations"],
-                              validate(teacher, student, val_images, cfg.levels)])
+        record = {"best": None, **payload["distill"], "config": dataclasses.asdict(cfg)}
+    held_out = None
+    if val_files and cfg.val_scenes:
+        val_images = crop_images(val_files, min(cfg.val_scenes, len(val_files)), cfg.crop, None)
+        held_out = (val_images, teacher_features(teacher, val_images, cfg.levels))
     rng = np.random.default_rng(cfg.seed + record["iterations"])
     start = last_save = time.monotonic()
 
     def save() -> None:
         save_checkpoint(out, student, {"distill": record,
                                        "distill_optimizer": optimizer.state_dict()})
+
+    def score() -> float | None:
+        """Score the held-out crops, record it, and write the best state when it is one."""
+        value = validate(student, held_out, cfg.levels)
+        record["val"].append([record["iterations"], value])
+        if value is not None and (record["best"] is None or value < record["best"][1]):
+            record["best"] = [record["iterations"], value]
+            save_checkpoint(best_path(out), student, {"distill": record})
+        return value
+
+    if not record["val"]:
+        score()
 
     while record["iterations"] < cfg.iterations:
         if cfg.minutes is not None and time.monotonic() - start > 60 * cfg.minutes:
@@ -218,26 +243,25 @@ def distill_features(teacher_path: Path, cache: Path, out: Path, cfg: DistillCon
         info = {"iteration": record["iterations"], "loss": record["losses"][-1],
                 "seconds": time.monotonic() - tick}
         done = record["iterations"] >= cfg.iterations
-        if done or time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
-            info["val"] = validate(teacher, student, val_images, cfg.levels)
-            record["val"].append([record["iterations"], info["val"]])
+        due = time.monotonic() - last_save > 60 * cfg.checkpoint_minutes
+        if done or due or record["iterations"] % max(cfg.val_every, 1) == 0:
+            info["val"] = score()
+        if done or due:
             save()
             last_save = time.monotonic()
         if on_step is not None:
             on_step(info)
     if record["val"][-1][0] != record["iterations"]:  # stopped by --minutes
-        record["val"].append([record["iterations"],
-                              validate(teacher, student, val_images, cfg.levels)])
+        score()
     save()
     return record
 
 
-def _size(text: str) -> tuple[int, int]:
+def _crop(text: str) -> tuple[int, int]:
     try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, not {text!r}") from None
-    return width, height
+        return parse_size(text, "--crop")
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -248,11 +272,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--iterations", type=int, default=DistillConfig.iterations)
     parser.add_argument("--minutes", type=float, default=None)
     parser.add_argument("--batch-size", type=int, default=DistillConfig.batch_size)
-    parser.add_argument("--crop", type=_size, default=DistillConfig.crop)
+    parser.add_argument("--crop", type=_crop, default=DistillConfig.crop)
     parser.add_argument("--levels", type=int, default=DistillConfig.levels)
     parser.add_argument("--lr", type=float, default=DistillConfig.lr)
     parser.add_argument("--precision", default=DistillConfig.precision,
                         choices=PRECISIONS)
+    parser.add_argument("--val-every", type=int, default=DistillConfig.val_every)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--seed", type=int, default=DistillConfig.seed)
     parser.add_argument("--resume", action="store_true")
@@ -261,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     cfg = DistillConfig(iterations=args.iterations, minutes=args.minutes,
                         batch_size=args.batch_size, crop=args.crop, levels=args.levels,
-                        lr=args.lr, precision=args.precision, seed=args.seed)
+                        lr=args.lr, precision=args.precision, seed=args.seed,
+                        val_every=args.val_every)
 
     def report(info: dict) -> None:
         line = f"{info['iteration']} loss {info['loss']:.4f} {info['seconds']:.2f} s"
@@ -276,6 +302,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"wrote {args.out}: {record['iterations']} iterations, held-out feature loss "
           f"{record['val'][0][1]} -> {record['val'][-1][1]}")
+    if record["best"] is not None:
+        print(f"best held-out state: {best_path(args.out)} (iteration {record['best'][0]}, "
+              f"{record['best'][1]:.4f})")
     return 0
 
 

@@ -10,7 +10,16 @@ from aacvp_cli.config import FEATURE_LAYOUTS, NetworkConfig
 from aacvp_cli.errors import InputError
 from aacvp_cli.network.checkpoint import load_model, read_checkpoint, save_checkpoint
 from aacvp_cli.network.model import AACVPMVSNet
-from aacvp_cli.training.distill import DistillConfig, distill_features, main
+from aacvp_cli.training.distill import (
+    DistillConfig,
+    best_path,
+    cache_files,
+    crop_images,
+    distill_features,
+    main,
+    teacher_features,
+    validate,
+)
 
 
 def _scene(path, rng, views=3, size=(48, 64)):
@@ -30,6 +39,13 @@ def cache(tmp_path):
     for i in range(2):
         _scene(tmp_path / "cache" / "val" / f"scene_{1_000_000 + i}.npz", rng)
     return tmp_path / "cache"
+
+
+def held_out_of(teacher_path, cache, cfg):
+    """The held-out crops and the teacher's features of them, as the distillation scores."""
+    val_files = cache_files(cache)[1]
+    images = crop_images(val_files, min(cfg.val_scenes, len(val_files)), cfg.crop, None)
+    return images, teacher_features(load_model(teacher_path).eval(), images, cfg.levels)
 
 
 @pytest.fixture
@@ -59,11 +75,17 @@ def test_the_light_layout_round_trips_and_older_files_read_as_the_paper_layout(t
 def test_distillation_fits_held_out_features_and_keeps_the_other_weights(tmp_path, cache,
                                                                          teacher):
     cfg = DistillConfig(iterations=60, batch_size=2, crop=(48, 32), levels=1, lr=3e-3,
-                        precision="fp32", val_scenes=2)
+                        precision="fp32", val_scenes=2, val_every=20)
     out = tmp_path / "light.pt"
     record = distill_features(teacher, cache, out, cfg)
     start, end = record["val"][0][1], record["val"][-1][1]
     assert end < 0.6 * start, record["val"]
+    scores = [value for _, value in record["val"]]
+    assert len(scores) >= 3  # the start, every val_every steps, the end
+    assert record["best"][1] == min(scores)
+    best = load_model(best_path(out))
+    assert validate(best, held_out_of(teacher, cache, cfg), cfg.levels) == \
+        pytest.approx(record["best"][1], rel=1e-5)
     student, original = load_model(out), load_model(teacher)
     assert student.config.feature_layout == "light"
     kept = {k: v for k, v in original.state_dict().items() if not k.startswith("features.")}
