@@ -78,6 +78,13 @@ def test_a_relight_out_of_range_is_one_sentence(tmp_path):
     assert_input_error(run("train", "--out", tmp_path / "run", "--relight", "1.5"), "--relight")
 
 
+@pytest.mark.parametrize("size", ["320", "8x8", "320x256x3", "axb"])
+def test_a_bad_size_is_one_sentence_and_starts_nothing(tmp_path, size):
+    assert_input_error(run("train", "--out", tmp_path / "run", "--size", size),
+                       "--size", "WIDTHxHEIGHT")
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_an_unavailable_device_is_one_sentence(tmp_path):
     result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",

@@ -108,3 +108,12 @@ def test_a_light_teacher_and_an_empty_cache_are_one_sentence(tmp_path, cache, te
     code = main([str(tmp_path / "o.pt"), "--teacher", str(teacher), "--cache",
                  str(tmp_path / "empty"), "--iterations", "1"])
     assert code == 2 and "No training scenes" in capsys.readouterr().err
+
+
+def test_a_bad_crop_is_an_argument_error_naming_it(tmp_path, cache, teacher, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(tmp_path / "o.pt"), "--teacher", str(teacher), "--cache", str(cache),
+              "--crop", "256"])
+    assert exit_info.value.code == 2
+    assert "--crop must be WIDTHxHEIGHT" in capsys.readouterr().err
+    assert not (tmp_path / "o.pt").exists()
