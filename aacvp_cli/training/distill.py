@@ -159,6 +159,17 @@ def teacher_features(teacher: AACVPMVSNet, images: torch.Tensor, levels: int):
         return teacher.pyramid_features(images, levels)
 
 
+def held_out_crops(teacher: AACVPMVSNet, val_files: list[Path],
+                   cfg: DistillConfig) -> tuple | None:
+    """The centre crops of up to ``cfg.val_scenes`` held-out scenes and the teacher's
+    features of them, ``(images, features)``, which every held-out score compares against
+    (None without held-out scenes)."""
+    if not val_files or not cfg.val_scenes:
+        return None
+    images = crop_images(val_files, min(cfg.val_scenes, len(val_files)), cfg.crop, None)
+    return images, teacher_features(teacher, images, cfg.levels)
+
+
 def validate(student: AACVPMVSNet, held_out: tuple | None, levels: int) -> float | None:
     """The feature loss on the held-out ``(images, teacher features)`` (None without any)."""
     if held_out is None:
@@ -203,10 +214,7 @@ def distill_features(teacher_path: Path, cache: Path, out: Path, cfg: DistillCon
         student.load_state_dict(model_from_payload(payload, out).state_dict())
         optimizer.load_state_dict(payload["distill_optimizer"])
         record = {"best": None, **payload["distill"], "config": dataclasses.asdict(cfg)}
-    held_out = None
-    if val_files and cfg.val_scenes:
-        val_images = crop_images(val_files, min(cfg.val_scenes, len(val_files)), cfg.crop, None)
-        held_out = (val_images, teacher_features(teacher, val_images, cfg.levels))
+    held_out = held_out_crops(teacher, val_files, cfg)
     rng = np.random.default_rng(cfg.seed + record["iterations"])
     start = last_save = time.monotonic()
 
@@ -246,14 +254,14 @@ def distill_features(teacher_path: Path, cache: Path, out: Path, cfg: DistillCon
         due = time.monotonic() - last_save > 60 * cfg.checkpoint_minutes
         if done or due or record["iterations"] % max(cfg.val_every, 1) == 0:
             info["val"] = score()
-        if done or due:
+        if due:
             save()
             last_save = time.monotonic()
         if on_step is not None:
             on_step(info)
     if record["val"][-1][0] != record["iterations"]:  # stopped by --minutes
         score()
-    save()
+    save()  # the last state, whether the iterations or --minutes ended the loop
     return record
 
 

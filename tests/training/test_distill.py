@@ -14,10 +14,9 @@ from aacvp_cli.training.distill import (
     DistillConfig,
     best_path,
     cache_files,
-    crop_images,
     distill_features,
+    held_out_crops,
     main,
-    teacher_features,
     validate,
 )
 
@@ -43,9 +42,7 @@ def cache(tmp_path):
 
 def held_out_of(teacher_path, cache, cfg):
     """The held-out crops and the teacher's features of them, as the distillation scores."""
-    val_files = cache_files(cache)[1]
-    images = crop_images(val_files, min(cfg.val_scenes, len(val_files)), cfg.crop, None)
-    return images, teacher_features(load_model(teacher_path).eval(), images, cfg.levels)
+    return held_out_crops(load_model(teacher_path).eval(), cache_files(cache)[1], cfg)
 
 
 @pytest.fixture
