@@ -16,6 +16,9 @@ FEATURE_LAYOUTS = {
     "light": (3, 32, 32, 32, 16, 16, 16, 16, 16),
 }
 
+#: How the coarse planes are placed: uniform in inverse depth, or in depth.
+COARSE_SPACINGS = ("inverse", "depth")
+
 
 @dataclass(frozen=True)
 class NetworkConfig:
@@ -48,8 +51,8 @@ class NetworkConfig:
         if self.feature_layout not in FEATURE_LAYOUTS:
             raise ValueError(f"feature_layout must be one of {', '.join(FEATURE_LAYOUTS)}, "
                              f"not {self.feature_layout!r}")
-        if self.coarse_spacing not in ("inverse", "depth"):
-            raise ValueError(f"coarse_spacing must be 'inverse' or 'depth', "
+        if self.coarse_spacing not in COARSE_SPACINGS:
+            raise ValueError(f"coarse_spacing must be one of {', '.join(COARSE_SPACINGS)}, "
                              f"not {self.coarse_spacing!r}")
         if self.source_weights and self.cost_mode != "gwc":
             raise ValueError("source weights need the gwc cost volume")

@@ -191,16 +191,17 @@ def _bar(iterations: int) -> Iterator:
 
 
 def _network(coarse_spacing: str, level_norms: bool, source_weights: bool, features: str):
-    from aacvp_cli.config import FEATURE_LAYOUTS, NetworkConfig
+    """The network of a fresh run; each option is checked under its own name."""
+    from aacvp_cli.config import COARSE_SPACINGS, FEATURE_LAYOUTS, NetworkConfig
 
     if features not in FEATURE_LAYOUTS:
         raise InputError(f"--features must be one of {', '.join(FEATURE_LAYOUTS)}, not "
                          f"{features!r}.")
-    try:
-        return NetworkConfig(coarse_spacing=coarse_spacing, level_norms=level_norms,
-                             source_weights=source_weights, feature_layout=features)
-    except ValueError as exc:
-        raise InputError(f"--coarse-spacing: {exc}.") from None
+    if coarse_spacing not in COARSE_SPACINGS:
+        raise InputError(f"--coarse-spacing must be one of {', '.join(COARSE_SPACINGS)}, not "
+                         f"{coarse_spacing!r}.")
+    return NetworkConfig(coarse_spacing=coarse_spacing, level_norms=level_norms,
+                         source_weights=source_weights, feature_layout=features)
 
 
 def register(app: typer.Typer) -> None:

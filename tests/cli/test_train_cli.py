@@ -103,7 +103,8 @@ def test_pseudo_labels_without_their_projects_are_one_sentence(tmp_path):
 @pytest.mark.parametrize("args", [["--far-planes", "49"], ["--far-planes", "-1"],
                                   ["--min-visible-from", "1"], ["--min-visible-from", "-0.5"],
                                   ["--grad-clip", "0"], ["--coarse-planes", "1"],
-                                  ["--plane-motion", "-1"], ["--features", "tiny"]])
+                                  ["--plane-motion", "-1"], ["--features", "tiny"],
+                                  ["--coarse-spacing", "log"]])
 def test_recipe_values_out_of_range_are_one_sentence(tmp_path, args):
     result = run("train", "--out", tmp_path / "run", "--cache", tmp_path / "cache",
                  "--device", "cpu", *args)
